@@ -1,0 +1,144 @@
+"""The fitter's input (DESIGN §7): a segment's record with its IMU and table arrays.
+
+The same objects come from the engine in memory and from ``data/*.mcap`` on disk, so that a campaign
+refitted from its files gives exactly the numbers the engine computed during the run.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from typing import Any, Literal
+
+import numpy as np
+from numpy.typing import NDArray
+
+SegmentKind = Literal["rate", "static", "soak", "settle"]
+SEGMENT_KINDS: tuple[str, ...] = ("rate", "static", "soak", "settle")
+
+
+@dataclass(frozen=True)
+class StationInfo:
+    """What the fitter needs of the station: where on Earth it is and its local gravity."""
+
+    latitude_deg: float
+    height_m: float
+    gravity_mps2: float
+
+
+@dataclass(frozen=True)
+class SegmentRecord:
+    """The ``/campaign/segment`` message: one segment of one point (DESIGN §7, contract)."""
+
+    segment_id: str
+    point: int
+    setpoint_c: float
+    pose: str
+    kind: str
+    commanded_rate_dps: float
+    azimuth_deg: float | None
+    start_ns: int
+    end_ns: int
+    frames: int = 0
+    rejected: int = 0
+    lost: int = 0
+    retries: int = 0
+
+    def to_json(self) -> dict[str, Any]:
+        return {
+            "segment_id": self.segment_id,
+            "point": self.point,
+            "setpoint_c": self.setpoint_c,
+            "pose": self.pose,
+            "kind": self.kind,
+            "commanded_rate_dps": self.commanded_rate_dps,
+            "azimuth_deg": self.azimuth_deg,
+            "start_ns": self.start_ns,
+            "end_ns": self.end_ns,
+            "frames": self.frames,
+            "rejected": self.rejected,
+            "lost": self.lost,
+            "retries": self.retries,
+        }
+
+    @classmethod
+    def from_json(cls, obj: dict[str, Any]) -> SegmentRecord:
+        azimuth = obj.get("azimuth_deg")
+        return cls(
+            segment_id=str(obj["segment_id"]),
+            point=int(obj["point"]),
+            setpoint_c=float(obj["setpoint_c"]),
+            pose=str(obj["pose"]),
+            kind=str(obj["kind"]),
+            commanded_rate_dps=float(obj["commanded_rate_dps"]),
+            azimuth_deg=None if azimuth is None else float(azimuth),
+            start_ns=int(obj["start_ns"]),
+            end_ns=int(obj["end_ns"]),
+            frames=int(obj.get("frames", 0)),
+            rejected=int(obj.get("rejected", 0)),
+            lost=int(obj.get("lost", 0)),
+            retries=int(obj.get("retries", 0)),
+        )
+
+
+def _empty(shape: tuple[int, ...], dtype: type) -> NDArray[Any]:
+    return np.zeros(shape, dtype=dtype)
+
+
+@dataclass
+class ImuArrays:
+    """IMU samples in time order: ``t_ns`` and ``seq`` int64, ``gyro_dps``/``accel_g`` N×3 float64."""
+
+    t_ns: NDArray[np.int64] = field(default_factory=lambda: _empty((0,), np.int64))
+    seq: NDArray[np.int64] = field(default_factory=lambda: _empty((0,), np.int64))
+    gyro_dps: NDArray[np.float64] = field(default_factory=lambda: _empty((0, 3), np.float64))
+    accel_g: NDArray[np.float64] = field(default_factory=lambda: _empty((0, 3), np.float64))
+    temperature_c: NDArray[np.float64] = field(default_factory=lambda: _empty((0,), np.float64))
+
+    def __len__(self) -> int:
+        return int(self.t_ns.shape[0])
+
+    def window(self, start_ns: int, end_ns: int) -> ImuArrays:
+        """The samples with ``start_ns <= t < end_ns`` (inclusive of ``end_ns`` when equal to a sample)."""
+        lo, hi = np.searchsorted(self.t_ns, [start_ns, end_ns], side="left")
+        if hi < len(self) and self.t_ns[hi] == end_ns:
+            hi += 1
+        return ImuArrays(
+            self.t_ns[lo:hi],
+            self.seq[lo:hi],
+            self.gyro_dps[lo:hi],
+            self.accel_g[lo:hi],
+            self.temperature_c[lo:hi],
+        )
+
+    @staticmethod
+    def concatenate(parts: list[ImuArrays]) -> ImuArrays:
+        if not parts:
+            return ImuArrays()
+        return ImuArrays(
+            np.concatenate([p.t_ns for p in parts]),
+            np.concatenate([p.seq for p in parts]),
+            np.concatenate([p.gyro_dps for p in parts]),
+            np.concatenate([p.accel_g for p in parts]),
+            np.concatenate([p.temperature_c for p in parts]),
+        )
+
+
+@dataclass
+class TableArrays:
+    """Table states in time order: ``t_ns`` int64, ``angle_deg`` total unwrapped, ``rate_dps``."""
+
+    t_ns: NDArray[np.int64] = field(default_factory=lambda: _empty((0,), np.int64))
+    angle_deg: NDArray[np.float64] = field(default_factory=lambda: _empty((0,), np.float64))
+    rate_dps: NDArray[np.float64] = field(default_factory=lambda: _empty((0,), np.float64))
+
+    def __len__(self) -> int:
+        return int(self.t_ns.shape[0])
+
+
+@dataclass
+class Segment:
+    """One segment as the fitter sees it."""
+
+    record: SegmentRecord
+    imu: ImuArrays
+    table: TableArrays
