@@ -1,0 +1,307 @@
+"""The station file: which devices a lab has, how to reach them, their limits (docs/station.md).
+
+Data only: the gravity, Earth-rate and pose computations that use these numbers live in
+``procedures/earth.py`` (``drivers`` imports no other package of ours). Relative paths in the file
+(frame layouts, register-map profiles) are resolved against the station file's directory.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Annotated, Any, Literal
+
+from pydantic import Field, ValidationInfo, field_validator, model_validator
+
+from drivers.config import FieldValueError, StrictModel, load_model
+from drivers.regmap import PROFILES_DIR, builtin_profiles, profile_path
+
+NonEmptyStr = Annotated[str, Field(min_length=1)]
+PositiveFloat = Annotated[float, Field(gt=0)]
+NonNegativeFloat = Annotated[float, Field(ge=0)]
+TcpPort = Annotated[int, Field(ge=1, le=65535)]
+ModbusUnitId = Annotated[int, Field(ge=0, le=247)]
+Baudrate = Annotated[int, Field(gt=0)]
+
+
+def _profile_reference(value: str, info: ValidationInfo, kind: str) -> str:
+    """A built-in profile name must be shipped; a path to a YAML file is resolved and must exist."""
+    if not value:
+        raise ValueError("must not be empty: a built-in name or a path to a YAML file")
+    path = profile_path(kind, value)
+    if path.parent == PROFILES_DIR / kind:
+        if not path.is_file():
+            known = ", ".join(builtin_profiles(kind)) or "none"
+            raise ValueError(
+                f"no built-in {kind} profile {value!r} (built in: {known}; or a path to a YAML file)"
+            )
+        return value
+    path = path.expanduser()
+    base_dir = (info.context or {}).get("base_dir")
+    if not path.is_absolute() and base_dir is not None:
+        path = Path(base_dir) / path
+    if not path.is_file():
+        raise ValueError(f"file not found: {path}")
+    return str(path)
+
+
+def _argv_reference(argv: list[str], placeholder: str, required: bool) -> list[str]:
+    if required and not any(placeholder in token for token in argv):
+        raise ValueError(f"the argument vector must contain the token {placeholder}")
+    return argv
+
+
+class SerialTransport(StrictModel):
+    """An IMU on a serial port (RS-232/RS-422 adapter; a pty in simulation). 8N1."""
+
+    kind: Literal["serial"]
+    port: NonEmptyStr
+    baudrate: Baudrate = 921600
+
+
+class CanTransport(StrictModel):
+    """An IMU on a CAN bus through python-can."""
+
+    kind: Literal["can"]
+    interface: NonEmptyStr = "socketcan"
+    channel: NonEmptyStr
+    bitrate: Baudrate = 1_000_000
+    # The frame layout names the CAN ids of its frames; set these to override them (same order).
+    arbitration_ids: list[Annotated[int, Field(ge=0, le=0x1FFFFFFF)]] | None = None
+    extended_id: bool = False
+
+    @model_validator(mode="after")
+    def _ids_fit_the_id_format(self) -> CanTransport:
+        if self.arbitration_ids is None:
+            return self
+        if not self.arbitration_ids:
+            raise FieldValueError(("arbitration_ids",), "must list at least one id, or be left out")
+        if len(set(self.arbitration_ids)) != len(self.arbitration_ids):
+            raise FieldValueError(("arbitration_ids",), "ids must be distinct")
+        if not self.extended_id:
+            for i, can_id in enumerate(self.arbitration_ids):
+                if can_id > 0x7FF:
+                    raise FieldValueError(
+                        ("arbitration_ids", i),
+                        f"{can_id:#x} needs a 29-bit id: set extended_id: true (11-bit ids are <= 0x7ff)",
+                    )
+        return self
+
+
+class Imu(StrictModel):
+    model: NonEmptyStr
+    serial_number: NonEmptyStr
+    rate_hz: PositiveFloat
+    transport: Annotated[SerialTransport | CanTransport, Field(discriminator="kind")]
+    frame_layout: str
+    # True when the IMU's cable runs off the table without a slip ring: then the table's
+    # unwrapped angle must be bounded (table.limits.max_total_angle_deg).
+    cabled: bool
+
+    @field_validator("frame_layout")
+    @classmethod
+    def _layout(cls, value: str, info: ValidationInfo) -> str:
+        return _profile_reference(value, info, "imu")
+
+
+class TcpTransport(StrictModel):
+    """Modbus TCP."""
+
+    kind: Literal["tcp"]
+    host: NonEmptyStr
+    port: TcpPort
+    unit_id: ModbusUnitId = 1
+
+
+class RtuTransport(StrictModel):
+    """Modbus RTU on a serial line (RS-485/RS-232)."""
+
+    kind: Literal["rtu"]
+    port: NonEmptyStr
+    baudrate: Baudrate = 9600
+    parity: Literal["N", "E", "O"] = "N"
+    stopbits: Literal[1, 2] = 1
+    unit_id: Annotated[int, Field(ge=1, le=247)] = 1
+
+
+class ChamberLimits(StrictModel):
+    min_c: float
+    max_c: float
+    max_ramp_c_per_min: PositiveFloat
+
+    @model_validator(mode="after")
+    def _ordered(self) -> ChamberLimits:
+        if self.min_c >= self.max_c:
+            raise FieldValueError(("max_c",), f"must be > min_c ({self.min_c:g}) (got {self.max_c:g})")
+        return self
+
+
+class SafeState(StrictModel):
+    """Where the chamber is left on any abort: controlling at ``setpoint_c``, or switched off."""
+
+    setpoint_c: float | None = 20.0
+    mode: Literal["auto", "off"] = "auto"
+
+    @model_validator(mode="after")
+    def _complete(self) -> SafeState:
+        if self.mode == "auto" and self.setpoint_c is None:
+            raise FieldValueError(("setpoint_c",), "mode auto needs a set point (or set mode: off)")
+        return self
+
+
+class Chamber(StrictModel):
+    model: NonEmptyStr
+    serial_number: NonEmptyStr
+    transport: Annotated[TcpTransport | RtuTransport, Field(discriminator="kind")]
+    profile: str = "watlow_f4t"
+    timeout_s: PositiveFloat = 1.0
+    retries: Annotated[int, Field(ge=0, le=20)] = 3
+    # DESIGN §7: /chamber/state is polled at >= 0.1 Hz.
+    poll_period_s: Annotated[float, Field(gt=0, le=10.0)] = 1.0
+    limits: ChamberLimits
+    safe_state: SafeState = SafeState()
+
+    @field_validator("profile")
+    @classmethod
+    def _profile(cls, value: str, info: ValidationInfo) -> str:
+        return _profile_reference(value, info, "chamber")
+
+    @model_validator(mode="after")
+    def _safe_state_within_limits(self) -> Chamber:
+        setpoint_c = self.safe_state.setpoint_c
+        if setpoint_c is not None and not self.limits.min_c <= setpoint_c <= self.limits.max_c:
+            raise FieldValueError(
+                ("safe_state", "setpoint_c"),
+                f"must be within limits.min_c..max_c ({self.limits.min_c:g}..{self.limits.max_c:g}) "
+                f"(got {setpoint_c:g})",
+            )
+        return self
+
+
+class TableLimits(StrictModel):
+    max_rate_dps: PositiveFloat
+    max_accel_dps2: PositiveFloat
+    # None: slip ring, the table may turn forever. A number: a cabled IMU, |unwrapped angle| bound.
+    max_total_angle_deg: PositiveFloat | None = None
+
+
+class Table(StrictModel):
+    model: NonEmptyStr
+    serial_number: NonEmptyStr
+    transport: TcpTransport
+    profile: str = "fogcal_table_v1"
+    timeout_s: PositiveFloat = 1.0
+    retries: Annotated[int, Field(ge=0, le=20)] = 3
+    # DESIGN §7: /table/state is polled at >= 10 Hz while recording.
+    poll_period_s: Annotated[float, Field(gt=0, le=0.1)] = 0.1
+    # The table's watchdog register is u16 milliseconds.
+    watchdog_timeout_s: Annotated[float, Field(ge=0.01, le=65.535)] = 1.0
+    heartbeat_period_s: PositiveFloat = 0.2
+    limits: TableLimits
+
+    @field_validator("profile")
+    @classmethod
+    def _profile(cls, value: str, info: ValidationInfo) -> str:
+        return _profile_reference(value, info, "table")
+
+    @model_validator(mode="after")
+    def _heartbeat_beats_watchdog(self) -> Table:
+        # Two heartbeats per watchdog period, so one late beat does not trip a controlled stop.
+        if self.heartbeat_period_s >= self.watchdog_timeout_s / 2:
+            raise FieldValueError(
+                ("heartbeat_period_s",),
+                f"must be < watchdog_timeout_s / 2 ({self.watchdog_timeout_s / 2:g}) "
+                f"(got {self.heartbeat_period_s:g})",
+            )
+        return self
+
+
+class Fixture(StrictModel):
+    model: NonEmptyStr
+    serial_number: NonEmptyStr
+
+
+class _OperatorBase(StrictModel):
+    name: NonEmptyStr
+    # Run on each prompt, no shell; every "{message}" in a token is replaced by the prompt text.
+    notify: list[NonEmptyStr] | None = None
+
+    @field_validator("notify")
+    @classmethod
+    def _notify(cls, value: list[str] | None) -> list[str] | None:
+        if value is not None and not value:
+            raise ValueError("must list the program and its arguments, or be left out")
+        return value
+
+
+class TerminalOperator(_OperatorBase):
+    """A person at the terminal confirms each pose."""
+
+    kind: Literal["terminal"]
+
+
+class CommandOperator(_OperatorBase):
+    """A program changes the pose: ``argv`` run with every "{pose}" replaced (e.g. ``+X``), no shell."""
+
+    kind: Literal["command"]
+    argv: Annotated[list[NonEmptyStr], Field(min_length=1)]
+    timeout_s: PositiveFloat = 600.0
+
+    @field_validator("argv")
+    @classmethod
+    def _argv(cls, value: list[str]) -> list[str]:
+        return _argv_reference(value, "{pose}", required=True)
+
+
+class FixtureOperator(_OperatorBase):
+    """A motorised fixture (or the simulated one) reached over TCP."""
+
+    kind: Literal["fixture"]
+    host: NonEmptyStr
+    port: TcpPort
+    timeout_s: PositiveFloat = 600.0
+
+
+class Uncertainty(StrictModel):
+    """The systematic budget (DESIGN §6), 1σ, combined with the fit's σ on the certificate."""
+
+    misalignment_urad: NonNegativeFloat = 0.0
+    gyro_scale_factor_ppm: NonNegativeFloat = 0.0
+    accel_scale_factor_ppm: NonNegativeFloat = 0.0
+    gyro_bias_dph: NonNegativeFloat = 0.0
+    accel_bias_ug: NonNegativeFloat = 0.0
+    time_base_ppm: NonNegativeFloat = 0.0
+
+
+class Station(StrictModel):
+    """A validated station file."""
+
+    name: NonEmptyStr
+    latitude_deg: Annotated[float, Field(ge=-90.0, le=90.0)]
+    height_m: Annotated[float, Field(ge=-500.0, le=9000.0)]
+    # Measured local gravity; None: WGS-84 normal gravity from latitude and height.
+    gravity_mps2: Annotated[float, Field(ge=9.7, le=9.9)] | None = None
+    imu: Imu
+    chamber: Chamber
+    table: Table
+    fixture: Fixture | None = None
+    operator: Annotated[TerminalOperator | CommandOperator | FixtureOperator, Field(discriminator="kind")]
+    uncertainty: Uncertainty = Uncertainty()
+    # Campaign-clock seconds per real second: 1 for a lab. A station printed by ``fogcal simulate
+    # --speed X`` says X, so that ``fogcal run`` keeps time with the simulated hardware.
+    clock_speed: Annotated[float, Field(gt=0, le=10_000)] = 1.0
+
+    @model_validator(mode="after")
+    def _cabled_imu_bounds_the_table(self) -> Station:
+        if self.imu.cabled and self.table.limits.max_total_angle_deg is None:
+            raise FieldValueError(
+                ("table", "limits", "max_total_angle_deg"),
+                "a cabled IMU (imu.cabled: true) needs a bound on the unwrapped table angle",
+            )
+        return self
+
+
+def load_station(path: str | Path) -> Station:
+    """Read and validate a station file; any problem is a one-line :class:`~drivers.config.ConfigError`."""
+    path = Path(path)
+    context: dict[str, Any] = {"base_dir": path.parent}
+    return load_model(Station, path, context)

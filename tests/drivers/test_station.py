@@ -1,0 +1,264 @@
+"""The station file: the documented example loads, every bad-file class is one precise line."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import pytest
+
+from drivers.config import ConfigError
+from drivers.station import (
+    CanTransport,
+    CommandOperator,
+    FixtureOperator,
+    RtuTransport,
+    SerialTransport,
+    Station,
+    TcpTransport,
+    TerminalOperator,
+    load_station,
+)
+
+EXAMPLE = Path(__file__).resolve().parents[2] / "docs" / "examples" / "station.yaml"
+EXAMPLE_TEXT = EXAMPLE.read_text()
+
+MINIMAL = """\
+name: sim
+latitude_deg: 30.5
+height_m: 50
+imu:
+  model: sim
+  serial_number: "1"
+  rate_hz: 200
+  transport: {kind: serial, port: /dev/pts/9}
+  frame_layout: fogcal_sim
+  cabled: false
+chamber:
+  model: sim
+  serial_number: "1"
+  transport: {kind: tcp, host: 127.0.0.1, port: 15020}
+  limits: {min_c: -40, max_c: 85, max_ramp_c_per_min: 2}
+table:
+  model: sim
+  serial_number: "1"
+  transport: {kind: tcp, host: 127.0.0.1, port: 15021}
+  limits: {max_rate_dps: 300, max_accel_dps2: 50}
+operator: {kind: terminal, name: tester}
+"""
+
+
+def _load(tmp_path: Path, text: str) -> Station:
+    path = tmp_path / "station.yaml"
+    path.write_text(text)
+    return load_station(path)
+
+
+def _fails(tmp_path: Path, text: str, line: int | None, field: str, message: str) -> ConfigError:
+    with pytest.raises(ConfigError) as caught:
+        _load(tmp_path, text)
+    error = caught.value
+    assert error.file == str(tmp_path / "station.yaml")
+    assert (error.line, error.field) == (line, field), str(error)
+    assert message in error.message, str(error)
+    return error
+
+
+def test_documented_example_loads() -> None:
+    station = load_station(EXAMPLE)
+    assert station.latitude_deg == 30.5
+    assert station.gravity_mps2 is None
+    assert station.imu.transport == SerialTransport(kind="serial", port="/dev/ttyUSB0", baudrate=921600)
+    assert station.imu.frame_layout == "kvh1750"
+    assert station.imu.cabled
+    assert station.chamber.transport == TcpTransport(kind="tcp", host="192.168.10.21", port=502, unit_id=1)
+    assert station.chamber.profile == "watlow_f4t"
+    assert station.table.limits.max_total_angle_deg == 3600
+    assert isinstance(station.operator, TerminalOperator)
+    assert station.operator.notify == ["notify-send", "fogcal", "{message}"]
+    assert station.uncertainty.misalignment_urad == 48
+
+
+def test_minimal_station_takes_the_documented_defaults(tmp_path: Path) -> None:
+    station = _load(tmp_path, MINIMAL)
+    assert station.imu.transport == SerialTransport(kind="serial", port="/dev/pts/9", baudrate=921600)
+    assert station.chamber.profile == "watlow_f4t"
+    assert (station.chamber.timeout_s, station.chamber.retries, station.chamber.poll_period_s) == (
+        1.0,
+        3,
+        1.0,
+    )
+    assert station.chamber.safe_state.setpoint_c == 20.0
+    assert station.chamber.safe_state.mode == "auto"
+    assert station.table.profile == "fogcal_table_v1"
+    assert station.table.poll_period_s == 0.1
+    assert (station.table.watchdog_timeout_s, station.table.heartbeat_period_s) == (1.0, 0.2)
+    assert station.table.limits.max_total_angle_deg is None
+    assert station.fixture is None
+    assert station.uncertainty.model_dump() == dict.fromkeys(station.uncertainty.model_dump(), 0.0)
+
+
+def test_transports_and_operators(tmp_path: Path) -> None:
+    text = (
+        MINIMAL.replace(
+            "transport: {kind: serial, port: /dev/pts/9}",
+            "transport: {kind: can, interface: virtual, channel: t1, arbitration_ids: [0x101, 0x102]}",
+        )
+        .replace(
+            "transport: {kind: tcp, host: 127.0.0.1, port: 15020}", "transport: {kind: rtu, port: /dev/pts/3}"
+        )
+        .replace(
+            "operator: {kind: terminal, name: tester}",
+            "operator: {kind: command, name: robot, argv: [flip, '{pose}']}",
+        )
+    )
+    station = _load(tmp_path, text)
+    assert station.imu.transport == CanTransport(
+        kind="can", interface="virtual", channel="t1", bitrate=1_000_000, arbitration_ids=[0x101, 0x102]
+    )
+    assert station.chamber.transport == RtuTransport(kind="rtu", port="/dev/pts/3")
+    assert (station.chamber.transport.parity, station.chamber.transport.stopbits) == ("N", 1)
+    assert isinstance(station.operator, CommandOperator)
+    assert station.operator.argv == ["flip", "{pose}"]
+    fixture = _load(
+        tmp_path,
+        MINIMAL.replace(
+            "{kind: terminal, name: tester}", "{kind: fixture, name: sim, host: 127.0.0.1, port: 7001}"
+        ),
+    )
+    assert isinstance(fixture.operator, FixtureOperator)
+    assert fixture.operator.port == 7001
+
+
+def test_relative_layout_path_is_resolved_against_the_station_file(tmp_path: Path) -> None:
+    (tmp_path / "layouts").mkdir()
+    (tmp_path / "layouts" / "mine.yaml").write_text("name: mine\n")
+    station = _load(tmp_path, MINIMAL.replace("frame_layout: fogcal_sim", "frame_layout: layouts/mine.yaml"))
+    assert station.imu.frame_layout == str(tmp_path / "layouts" / "mine.yaml")
+
+
+E = EXAMPLE_TEXT
+
+
+@pytest.mark.parametrize(
+    ("old", "new", "line", "field", "message"),
+    [
+        # syntax error
+        ("  model: KVH 1750", "  model: [KVH 1750", 10, "", "YAML syntax error"),
+        # unknown key
+        ("  rate_hz: 1000", "  rate_hz: 1000\n  rate: 3", 12, "imu.rate", "unknown key"),
+        ("uncertainty:", "uncertainty:\n  gyro_bias_ppm: 1", 68, "uncertainty.gyro_bias_ppm", "unknown key"),
+        # wrong type
+        ("  rate_hz: 1000", "  rate_hz: fast", 11, "imu.rate_hz", "must be a number"),
+        ("  cabled: true ", "  cabled: maybe ", 17, "imu.cabled", "must be true or false"),
+        (
+            "    port: 502\n    unit_id: 1\n  profile: watlow_f4t",
+            "    port: http\n    unit_id: 1\n  profile: watlow_f4t",
+            25,
+            "chamber.transport.port",
+            "must be an integer",
+        ),
+        # out of range
+        ("latitude_deg: 30.5 ", "latitude_deg: 95 ", 4, "latitude_deg", "must be <= 90 (got 95)"),
+        ("# gravity_mps2: 9.79345", "gravity_mps2: 98.1", 6, "gravity_mps2", "must be <= 9.9"),
+        ("poll_period_s: 0.05", "poll_period_s: 0.5", 50, "table.poll_period_s", "must be <= 0.1"),
+        ("max_rate_dps: 300", "max_rate_dps: -300", 54, "table.limits.max_rate_dps", "must be > 0"),
+        (
+            "misalignment_urad: 48",
+            "misalignment_urad: -1",
+            68,
+            "uncertainty.misalignment_urad",
+            "must be >= 0",
+        ),
+        ("    kind: serial", "    kind: usb", 13, "imu.transport.kind", "must be one of 'serial', 'can'"),
+        (
+            "  kind: terminal",
+            "  kind: robot",
+            63,
+            "operator.kind",
+            "must be one of 'terminal', 'command', 'fixture'",
+        ),
+        (
+            "  profile: watlow_f4t",
+            "  profile: watlow_f9",
+            27,
+            "chamber.profile",
+            "no built-in chamber profile",
+        ),
+        ("frame_layout: kvh1750", "frame_layout: kvh9999", 16, "imu.frame_layout", "built in: "),
+        (
+            "frame_layout: kvh1750",
+            "frame_layout: layouts/absent.yaml",
+            16,
+            "imu.frame_layout",
+            "file not found",
+        ),
+        # missing required field
+        ("    port: /dev/ttyUSB0\n", "", 12, "imu.transport.port", "required key is missing"),
+        ('  serial_number: "175012345"\n', "", 8, "imu.serial_number", "required key is missing"),
+        ("    max_accel_dps2: 50\n", "", 53, "table.limits.max_accel_dps2", "required key is missing"),
+        ("  name: A. Operator\n", "", 62, "operator.name", "required key is missing"),
+        # bad cross-field combination
+        (
+            "    kind: tcp\n    host: 192.168.10.21\n    port: 502\n",
+            "    kind: rtu\n",
+            22,
+            "chamber.transport.port",
+            "required key is missing",
+        ),
+        (
+            "heartbeat_period_s: 0.2",
+            "heartbeat_period_s: 0.6",
+            52,
+            "table.heartbeat_period_s",
+            "must be < watchdog_timeout_s / 2 (0.5)",
+        ),
+        (
+            "max_total_angle_deg: 3600",
+            "max_total_angle_deg: null",
+            56,
+            "table.limits.max_total_angle_deg",
+            "a cabled IMU",
+        ),
+        ("min_c: -40", "min_c: 90", 33, "chamber.limits.max_c", "must be > min_c (90)"),
+        (
+            "setpoint_c: 20.0 ",
+            "setpoint_c: 120.0 ",
+            36,
+            "chamber.safe_state.setpoint_c",
+            "must be within limits",
+        ),
+        (
+            "    setpoint_c: 20.0        # on any abort the chamber goes back to room temperature\n",
+            "    setpoint_c: null\n",
+            36,
+            "chamber.safe_state.setpoint_c",
+            "mode auto needs a set point",
+        ),
+        ("  kind: terminal\n", "  kind: command\n  argv: [rotate, --now]\n", 64, "operator.argv", "{pose}"),
+    ],
+)
+def test_bad_station_files(tmp_path: Path, old: str, new: str, line: int, field: str, message: str) -> None:
+    assert old in E
+    _fails(tmp_path, E.replace(old, new, 1), line, field, message)
+
+
+def test_can_ids_must_fit_the_id_format(tmp_path: Path) -> None:
+    text = MINIMAL.replace(
+        "transport: {kind: serial, port: /dev/pts/9}",
+        "transport: {kind: can, channel: c, arbitration_ids: [0x100, 0x900]}",
+    )
+    _fails(tmp_path, text, 8, "imu.transport.arbitration_ids[1]", "extended_id")
+    extended = text.replace("0x900]}", "0x900], extended_id: true}")
+    transport = _load(tmp_path, extended).imu.transport
+    assert isinstance(transport, CanTransport) and transport.arbitration_ids == [0x100, 0x900]
+
+
+def test_safe_state_off_needs_no_set_point(tmp_path: Path) -> None:
+    limits = "  limits: {min_c: -40, max_c: 85, max_ramp_c_per_min: 2}"
+    text = MINIMAL.replace(limits, limits + "\n  safe_state: {setpoint_c: null, mode: 'off'}")
+    assert _load(tmp_path, text).chamber.safe_state.setpoint_c is None
+
+
+def test_unreadable_station_file(tmp_path: Path) -> None:
+    with pytest.raises(ConfigError, match="file not found"):
+        load_station(tmp_path / "nothing.yaml")
