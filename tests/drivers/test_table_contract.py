@@ -1,0 +1,326 @@
+"""RateTable contract: the real driver over real Modbus TCP (127.0.0.1) against the simulated table.
+
+Time is virtual: the test advances it with ``await clock.sleep(...)``; the driver's heartbeat and the
+table's watchdog run on the same clock.
+"""
+
+from __future__ import annotations
+
+from collections.abc import AsyncIterator
+from dataclasses import dataclass
+from pathlib import Path
+
+import pytest
+from hypothesis import given
+from hypothesis import strategies as st
+
+from drivers.clock import NS_PER_S, VirtualClock
+from drivers.config import ConfigError
+from drivers.modbus import ModbusLink
+from drivers.regmap import load_register_map, parse_register_map
+from drivers.table import (
+    DeviceClockMapper,
+    ModbusRateTable,
+    TableCommandRejected,
+    TableError,
+    TableFault,
+    table_map,
+)
+from simulators.faults import FaultDecision, FaultPlan, Outcome
+from simulators.table_server import TableServer
+from simulators.truth import default_truth
+from simulators.world import World
+
+T0_NS = 1_767_225_600 * NS_PER_S
+RATE_ERROR = 1 + default_truth().table.rate_error_ppm * 1e-6
+PROFILE = Path(__file__).parents[2] / "drivers" / "profiles" / "table" / "fogcal_table_v1.yaml"
+
+
+@dataclass
+class Bench:
+    clock: VirtualClock
+    server: TableServer
+    table: ModbusRateTable
+    link: ModbusLink
+
+    def starts(self) -> int:
+        return sum(1 for record in self.server.command_log if record.command == "START")
+
+
+async def make_bench(profile: str = "fogcal_table_v1", timeout_s: float = 0.3) -> AsyncIterator[Bench]:
+    clock = VirtualClock(T0_NS)
+    server = TableServer(World(default_truth(), 3, T0_NS), clock, max_rate_dps=300.0, profile=profile)
+    port = await server.start_tcp()
+    link = ModbusLink(name="table", transport="tcp", port=port, timeout_s=timeout_s, read_retries=2)
+    table = ModbusRateTable(
+        link, load_register_map("table", profile), clock, heartbeat_period_s=0.5, watchdog_timeout_s=2.0
+    )
+    await table.connect()
+    try:
+        yield Bench(clock, server, table, link)
+    finally:
+        await table.close()
+        await server.stop()
+
+
+@pytest.fixture
+async def bench() -> AsyncIterator[Bench]:
+    async for made in make_bench():
+        yield made
+
+
+async def test_enable_arms_watchdog_and_feeds_heartbeat(bench: Bench) -> None:
+    state = await bench.table.read_state()
+    assert not state.enabled and not state.moving and state.fault == TableFault.NONE
+    await bench.table.enable()
+    state = await bench.table.read_state()
+    assert state.enabled and state.status & 0x100, "WATCHDOG_OK"
+    await bench.clock.sleep(10.0)
+    state = await bench.table.read_state()
+    assert state.enabled and not state.faulted, "the heartbeat kept the watchdog fed"
+    await bench.table.disable()
+    assert not (await bench.table.read_state()).enabled
+
+
+async def test_rate_reaches_at_rate_after_rate_over_accel(bench: Bench) -> None:
+    await bench.table.enable()
+    await bench.table.set_rate(60.0, 20.0)
+    state = await bench.table.read_state()
+    assert state.mode == "RATE" and state.moving and not state.at_rate
+    await bench.clock.sleep(2.99)
+    assert not (await bench.table.read_state()).at_rate
+    await bench.clock.sleep(0.02)
+    state = await bench.table.read_state()
+    assert state.at_rate and state.rate_dps == pytest.approx(60.0 * RATE_ERROR, rel=1e-7)
+
+
+async def test_angle_grows_at_commanded_rate_times_one_plus_error(bench: Bench) -> None:
+    await bench.table.enable()
+    await bench.table.set_rate(-100.0, 200.0)
+    await bench.clock.sleep(1.0)
+    first = await bench.table.read_state()
+    await bench.clock.sleep(20.0)
+    second = await bench.table.read_state()
+    elapsed_s = (second.t_ns - first.t_ns) / NS_PER_S
+    assert elapsed_s == 20.0
+    assert (second.angle_deg - first.angle_deg) / elapsed_s == pytest.approx(-100.0 * RATE_ERROR, rel=1e-9)
+    assert second.angle_deg < -1900.0, "the angle is total, not wrapped"
+
+
+async def test_state_time_is_the_latched_device_time_on_the_campaign_clock(bench: Bench) -> None:
+    await bench.clock.sleep(3.25)
+    state = await bench.table.read_state()
+    assert state.t_ns == bench.clock.now_ns()
+
+
+async def test_stop_decelerates_to_rest(bench: Bench) -> None:
+    await bench.table.enable()
+    await bench.table.set_rate(50.0, 100.0)
+    await bench.clock.sleep(2.0)
+    await bench.table.stop(25.0)
+    assert (await bench.table.read_state()).mode == "IDLE"
+    start_ns = bench.clock.now_ns()
+    state = await bench.table.wait_at_rest(timeout_s=10.0)
+    assert not state.moving and state.rate_dps == 0.0
+    assert 2.0 <= (state.t_ns - start_ns) / NS_PER_S <= 2.1  # 50 °/s at 25 °/s², polled at 10 Hz
+    await bench.table.disable()
+
+
+async def test_wait_at_rest_times_out(bench: Bench) -> None:
+    await bench.table.enable()
+    await bench.table.set_rate(10.0, 10.0)
+    with pytest.raises(TableError, match="not at rest after 1 s"):
+        await bench.table.wait_at_rest(timeout_s=1.0)
+
+
+async def test_move_to_total_angle(bench: Bench) -> None:
+    await bench.table.enable()
+    await bench.table.move_to(-450.25, 90.0, 180.0)
+    state = await bench.table.read_state()
+    assert state.mode == "POSITION" and state.moving
+    state = await bench.table.wait_at_rest(timeout_s=20.0)
+    assert state.in_position and state.angle_deg == -450.25
+
+
+async def test_every_command_is_acknowledged_with_a_new_sequence(bench: Bench) -> None:
+    await bench.table.enable()
+    await bench.table.set_rate(20.0, 40.0)
+    await bench.table.stop()
+    await bench.table.wait_at_rest(timeout_s=5.0)
+    await bench.table.disable()
+    commands = [r.command for r in bench.server.command_log]
+    assert commands == ["ENABLE", "START", "STOP", "DISABLE"]
+    assert bench.server._ack == 4
+    assert all(r.result == "ACCEPTED" for r in bench.server.command_log)
+
+
+async def test_over_limit_rate_is_refused_and_nothing_moves(bench: Bench) -> None:
+    await bench.table.enable()
+    with pytest.raises(TableCommandRejected, match=r"exception 3 .*limits: rate 300 °/s"):
+        await bench.table.set_rate(301.0, 20.0)
+    with pytest.raises(TableCommandRejected, match="above the maximum 1000"):
+        await bench.table.set_rate(5000.0, 20.0)
+    await bench.clock.sleep(2.0)
+    state = await bench.table.read_state()
+    assert not state.moving and state.angle_deg == 0.0 and bench.starts() == 0
+    await bench.table.set_rate(30.0, 20.0)
+    assert bench.starts() == 1, "the sequence numbers of refused writes were not used up"
+
+
+async def test_refused_command_result_is_an_error(bench: Bench) -> None:
+    with pytest.raises(TableCommandRejected, match="REJECTED_NOT_ENABLED"):
+        await bench.table.set_rate(10.0, 10.0)
+    await bench.table.enable()
+    await bench.table.set_rate(10.0, 10.0)
+    with pytest.raises(TableCommandRejected, match="REJECTED_MOVING"):
+        await bench.table.disable()
+
+
+class _FirstRequestFails(FaultPlan):
+    """Virtual time stands still during I/O, so time windows cannot pick one request: count instead."""
+
+    def __init__(self, outcome: Outcome) -> None:
+        super().__init__()
+        self.outcome: Outcome = outcome
+
+    def decide(self, t_ns: int, function_code: int | None = None) -> FaultDecision:
+        self.counters.decided += 1
+        return FaultDecision(self.outcome if self.counters.decided == 1 else "answer")
+
+
+async def test_lost_reply_is_resolved_by_the_acknowledgement_not_a_resend(bench: Bench) -> None:
+    await bench.table.enable()
+    bench.server.faults = plan = _FirstRequestFails("drop")
+    await bench.table.set_rate(40.0, 40.0)
+    assert plan.counters.decided >= 3, "write, ack read-back, confirmation read"
+    assert bench.starts() == 1
+    assert bench.link.counters.unanswered_writes == 1
+    assert bench.server._ack == 2
+
+
+async def test_lost_request_is_sent_again_with_the_same_sequence(bench: Bench) -> None:
+    await bench.table.enable()
+    bench.server.faults = _FirstRequestFails("disconnect")
+    await bench.table.set_rate(40.0, 40.0)
+    assert bench.starts() == 1
+    assert bench.server._ack == 2
+    assert bench.link.counters.unanswered_writes == 1 and bench.link.counters.reconnects >= 1
+
+
+async def test_duplicate_sequence_is_not_applied_twice(bench: Bench) -> None:
+    await bench.table.enable()
+    address, registers = bench.table._command_registers("STOP", {}, 1)
+    await bench.link.write_registers(address, registers, verify=False)
+    assert [r.command for r in bench.server.command_log] == ["ENABLE"]
+
+
+async def test_stopped_heartbeat_makes_the_table_stop_itself(bench: Bench) -> None:
+    await bench.table.enable()
+    await bench.table.set_rate(90.0, 90.0)
+    await bench.clock.sleep(3.0)
+    assert bench.table._heartbeat is not None
+    bench.table._heartbeat.cancel()
+    await bench.clock.sleep(2.6)
+    state = await bench.table.read_state()
+    assert state.fault == TableFault.WATCHDOG and state.faulted and state.mode == "IDLE"
+    state = await bench.table.wait_at_rest(timeout_s=5.0)
+    assert state.rate_dps == 0.0
+    with pytest.raises(TableCommandRejected, match="REJECTED_FAULT"):
+        await bench.table.set_rate(10.0, 10.0)
+    # Recovery: the host resets the fault and enables again, which restarts its heartbeat.
+    bench.table._stop_heartbeat()
+    await bench.table.reset_fault()
+    assert not (await bench.table.read_state()).faulted
+    await bench.table.enable()
+    await bench.clock.sleep(5.0)
+    await bench.table.set_rate(10.0, 10.0)
+    assert (await bench.table.read_state()).mode == "RATE"
+
+
+async def test_estop_is_reported_and_reset_needs_release(bench: Bench) -> None:
+    await bench.table.enable()
+    await bench.table.set_rate(50.0, 100.0)
+    await bench.clock.sleep(1.0)
+    bench.server.press_estop()
+    state = await bench.table.read_state()
+    assert state.estop and state.faulted and state.fault == TableFault.ESTOP and not state.enabled
+    await bench.table.wait_at_rest(timeout_s=2.0)
+    with pytest.raises(TableCommandRejected, match="REJECTED_ESTOP"):
+        await bench.table.reset_fault()
+    bench.server.release_estop()
+    await bench.table.reset_fault()
+    await bench.table.enable()
+    state = await bench.table.read_state()
+    assert state.enabled and not state.faulted and not state.estop
+
+
+async def test_close_stops_a_moving_table(bench: Bench) -> None:
+    await bench.table.enable()
+    await bench.table.set_rate(30.0, 60.0)
+    await bench.clock.sleep(1.0)
+    await bench.table.close()
+    assert bench.server.command_log[-1].command == "STOP"
+    await bench.clock.sleep(5.0)
+    assert bench.server.world.table_state(bench.clock.now_ns()).moving is False
+
+
+async def test_close_disables_a_table_at_rest(bench: Bench) -> None:
+    await bench.table.enable()
+    await bench.table.close()
+    assert [r.command for r in bench.server.command_log] == ["ENABLE", "DISABLE"]
+
+
+async def test_a_reconnecting_host_feeds_a_table_left_enabled(bench: Bench) -> None:
+    await bench.table.enable()
+    bench.table._stop_heartbeat()
+    await bench.link.close()
+    regmap = load_register_map("table", "fogcal_table_v1")
+    again = ModbusRateTable(bench.link, regmap, bench.clock, heartbeat_period_s=0.5, watchdog_timeout_s=2.0)
+    await again.connect()
+    await bench.clock.sleep(6.0)
+    assert not (await again.read_state()).faulted
+    await again.set_rate(10.0, 10.0)
+    await again.close()
+
+
+async def test_map_without_device_time_uses_the_request_midpoint(tmp_path: Path) -> None:
+    # The same block, but its time register is only an uptime counter, not latched with the angle.
+    text = PROFILE.read_text().replace("device_time_us:", "uptime_us:")
+    profile = tmp_path / "no_device_time.yaml"
+    profile.write_text(text)
+    async for bench in make_bench(str(profile)):
+        await bench.clock.sleep(1.5)
+        state = await bench.table.read_state()
+        assert state.t_ns == bench.clock.now_ns()
+
+
+def test_a_map_missing_a_role_is_a_one_line_config_error() -> None:
+    text = PROFILE.read_text().replace("  ack_sequence: {address: 3, table: input, type: u16}\n", "")
+    with pytest.raises(ConfigError, match=r"^bad\.yaml:\d+: fields: no field 'ack_sequence'"):
+        table_map(parse_register_map(text, name="bad.yaml"))
+    text = PROFILE.read_text().replace("RESET_FAULT: 4, HOME: 5", "RESET_FAULT: 4, HOME: 4")
+    with pytest.raises(ConfigError, match=r"device\.command_bits: bit numbers must be distinct"):
+        table_map(parse_register_map(text, name="bad.yaml"))
+
+
+@given(
+    offset_ns=st.integers(-(10**18), 10**18),
+    delays=st.lists(st.tuples(st.integers(0, 5_000_000), st.integers(0, 5_000_000)), min_size=1, max_size=50),
+)
+def test_device_clock_mapping_stays_within_every_bound(offset_ns: int, delays: list[tuple[int, int]]) -> None:
+    """The device latches between request and reply; the estimate never leaves the tightest bound."""
+    mapper = DeviceClockMapper()
+    device_us = 1_000_000
+    best_rtt = None
+    for up_ns, down_ns in delays:
+        device_us += 100_000
+        latch_ns = device_us * 1000 + offset_ns
+        mapped = mapper.to_campaign_ns(device_us, latch_ns - up_ns, latch_ns + down_ns)
+        best_rtt = up_ns + down_ns if best_rtt is None else min(best_rtt, up_ns + down_ns)
+        assert abs(mapped - latch_ns) <= best_rtt
+
+
+def test_device_clock_reboot_starts_afresh() -> None:
+    mapper = DeviceClockMapper()
+    assert mapper.to_campaign_ns(5_000_000, 10_000_000_000, 10_000_000_000) == 10_000_000_000
+    assert mapper.to_campaign_ns(1_000, 20_000_000_000, 20_000_000_200) == 20_000_000_100
