@@ -1,0 +1,669 @@
+"""IMU frame layouts as data, their checksums, and the vectorised block decoder and encoder.
+
+A *frame layout* (``profiles/imu/*.yaml``, see ``docs/frame-layouts.md``) says where each quantity sits
+in one binary frame of a serial IMU: header bytes, total length, fields (offset, type, endianness,
+scale, meaning), the gyro unit, the sequence counter's width and the checksum. A *CAN layout* says how
+one sample is spread over several CAN frames. Both the drivers and the simulated IMU read the same
+files, so a layout is written once.
+
+Decoding is per block, never per frame: a 22-hour dry-run pushes ~16 million frames through a pty.
+:class:`BlockDecoder` finds headers with numpy, checks every candidate's checksum at once (one numpy
+operation per byte position), and decodes the good frames with ``numpy.frombuffer``-style views of a
+structured dtype. :func:`encode_frames` is its inverse, used by the simulator and the tests.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+from functools import cache
+from pathlib import Path
+from typing import Any, Literal
+
+import numpy as np
+from numpy.typing import NDArray
+from pydantic import Field, field_validator
+
+from drivers.config import ConfigError, PathKey, StrictModel, format_field, line_of, read_yaml, validate_data
+
+PROFILE_DIR = Path(__file__).parent / "profiles" / "imu"
+
+FieldType = Literal["u8", "i8", "u16", "i16", "u32", "i32", "f32", "f64"]
+Meaning = Literal[
+    "gyro_x", "gyro_y", "gyro_z", "accel_x", "accel_y", "accel_z", "temperature", "status", "sequence"
+]
+Endian = Literal["big", "little"]
+
+_TYPE_CODES: dict[str, str] = {
+    "u8": "u1",
+    "i8": "i1",
+    "u16": "u2",
+    "i16": "i2",
+    "u32": "u4",
+    "i32": "i4",
+    "f32": "f4",
+    "f64": "f8",
+}
+GYRO_MEANINGS = ("gyro_x", "gyro_y", "gyro_z")
+ACCEL_MEANINGS = ("accel_x", "accel_y", "accel_z")
+_RECORD_REQUIRED = (*GYRO_MEANINGS, *ACCEL_MEANINGS, "temperature")
+_CHECKSUM_WIDTH = {"crc32_mpeg2": 4, "crc8": 1, "xor": 1, "none": 0}
+
+U8 = NDArray[np.uint8]
+F64 = NDArray[np.float64]
+I64 = NDArray[np.int64]
+
+
+def _type_size(type_name: str) -> int:
+    return int(_TYPE_CODES[type_name][1])
+
+
+def _is_integer_type(type_name: str) -> bool:
+    return not type_name.startswith("f")
+
+
+def _parse_hex(text: str) -> bytes:
+    try:
+        return bytes.fromhex(text)
+    except ValueError:
+        raise ValueError(f"must be hex bytes such as 'FE 81 FF 55' (got {text!r})") from None
+
+
+class FieldSpec(StrictModel):
+    """One quantity in a record: ``value = raw · scale`` (gyro then converted from ``gyro_units``)."""
+
+    meaning: Meaning
+    offset: int = Field(ge=0)
+    type: FieldType
+    endian: Endian | None = None
+    scale: float = 1.0
+
+    @field_validator("scale")
+    @classmethod
+    def _nonzero(cls, value: float) -> float:
+        if value == 0:
+            raise ValueError("must not be 0")
+        return value
+
+
+class ChecksumSpec(StrictModel):
+    """Checksum ``kind`` over bytes ``start``..``end``-1, stored at ``offset``.
+
+    ``crc32_mpeg2``: poly 0x04C11DB7, init 0xFFFFFFFF, no reflection, xorout 0 (4 bytes).
+    ``crc8``: ``poly``/``init`` configurable, no reflection, xorout 0 (1 byte).
+    ``xor``: XOR of the bytes (1 byte). ``sum``: sum of the bytes modulo 256^``width_bytes``.
+    """
+
+    kind: Literal["crc32_mpeg2", "crc8", "xor", "sum", "none"]
+    start: int = Field(default=0, ge=0)
+    end: int = Field(default=0, ge=0)
+    offset: int = Field(default=0, ge=0)
+    endian: Endian | None = None
+    poly: int = Field(default=0x07, ge=1, le=0xFF)
+    init: int = Field(default=0x00, ge=0, le=0xFF)
+    width_bytes: Literal[1, 2] = 1
+
+    @property
+    def width(self) -> int:
+        return self.width_bytes if self.kind == "sum" else _CHECKSUM_WIDTH[self.kind]
+
+
+class RecordLayout(StrictModel):
+    """Fields of one fixed-length binary record (a serial frame, or a reassembled CAN sample)."""
+
+    name: str
+    description: str = ""
+    length: int = Field(gt=0, le=4096)
+    endian: Endian
+    gyro_units: Literal["dps", "rad_s"]
+    fields: tuple[FieldSpec, ...]
+    status_ok: int = Field(default=0, ge=0)  # the status word of a healthy sample (what the simulator sends)
+
+    def field(self, meaning: str) -> FieldSpec | None:
+        return next((f for f in self.fields if f.meaning == meaning), None)
+
+    def dtype(self) -> np.dtype[Any]:
+        """Structured dtype whose field names are the meanings."""
+        return _record_dtype(self)
+
+    def decode_records(self, records: U8) -> dict[str, NDArray[Any]]:
+        """Decode an (N, length) uint8 array: physical gyro_dps, accel_g, temperature_c, status."""
+        n = records.shape[0]
+        view = np.ascontiguousarray(records).reshape(-1).view(self.dtype())
+        gyro = np.empty((n, 3))
+        accel = np.empty((n, 3))
+        to_dps = math.degrees(1.0) if self.gyro_units == "rad_s" else 1.0
+        for axis, meaning in enumerate(GYRO_MEANINGS):
+            spec = self.field(meaning)
+            assert spec is not None
+            gyro[:, axis] = view[meaning].astype(np.float64) * (spec.scale * to_dps)
+        for axis, meaning in enumerate(ACCEL_MEANINGS):
+            spec = self.field(meaning)
+            assert spec is not None
+            accel[:, axis] = view[meaning].astype(np.float64) * spec.scale
+        temp_spec = self.field("temperature")
+        assert temp_spec is not None
+        temperature = view["temperature"].astype(np.float64) * temp_spec.scale
+        status_spec = self.field("status")
+        status = (
+            np.zeros(n, np.int64)
+            if status_spec is None
+            else np.round(view["status"].astype(np.float64) * status_spec.scale).astype(np.int64)
+        )
+        out: dict[str, NDArray[Any]] = {
+            "gyro_dps": gyro,
+            "accel_g": accel,
+            "temperature_c": temperature,
+            "status": status,
+        }
+        if self.field("sequence") is not None:
+            out["sequence"] = view["sequence"].astype(np.int64)
+        return out
+
+    def encode_records(
+        self, gyro_dps: F64, accel_g: F64, temperature_c: F64, status: NDArray[Any], sequence: I64 | None
+    ) -> U8:
+        """Inverse of :meth:`decode_records`: an (N, length) uint8 array, other bytes zero."""
+        n = len(temperature_c)
+        records = np.zeros(n, self.dtype())
+        from_dps = math.radians(1.0) if self.gyro_units == "rad_s" else 1.0
+        values: dict[str, NDArray[Any]] = {"temperature": np.asarray(temperature_c, np.float64)}
+        for axis, meaning in enumerate(GYRO_MEANINGS):
+            values[meaning] = np.asarray(gyro_dps, np.float64)[:, axis] * from_dps
+        for axis, meaning in enumerate(ACCEL_MEANINGS):
+            values[meaning] = np.asarray(accel_g, np.float64)[:, axis]
+        if self.field("status") is not None:
+            values["status"] = np.asarray(status, np.float64)
+        for spec in self.fields:
+            if spec.meaning == "sequence":
+                assert sequence is not None
+                records["sequence"] = sequence
+                continue
+            scaled = values[spec.meaning] / spec.scale
+            if _is_integer_type(spec.type):
+                info = np.iinfo(_TYPE_CODES[spec.type])
+                records[spec.meaning] = np.clip(np.round(scaled), info.min, info.max)
+            else:
+                records[spec.meaning] = scaled
+        return records.view(np.uint8).reshape(n, self.length)
+
+
+class FrameLayout(RecordLayout):
+    """A serial IMU frame: header, fields, sequence counter width and checksum."""
+
+    transport: Literal["serial"]
+    header: str
+    sequence_bits: int = Field(ge=1, le=32)
+    checksum: ChecksumSpec
+
+    @field_validator("header")
+    @classmethod
+    def _hex_header(cls, value: str) -> str:
+        if not _parse_hex(value):
+            raise ValueError("must have at least one byte")
+        return value
+
+    @property
+    def header_bytes(self) -> bytes:
+        return _parse_hex(self.header)
+
+    @property
+    def sequence_modulus(self) -> int:
+        return 1 << self.sequence_bits
+
+
+class CanLayout(StrictModel):
+    """One sample over several CAN frames (``frame_ids``, sent in this order).
+
+    Every frame carries the sample's sequence counter (its low ``tag_bits`` bits) at byte ``tag_offset``;
+    the other ``payload_bytes`` bytes of the frames, concatenated in id order, form the ``record``.
+    """
+
+    transport: Literal["can"]
+    name: str
+    description: str = ""
+    frame_ids: tuple[int, ...] = Field(min_length=1)
+    extended_id: bool = False
+    tag_offset: int = Field(ge=0, le=7)
+    tag_bits: Literal[8] = 8
+    payload_bytes: int = Field(ge=1, le=7)
+    record: RecordLayout
+
+    @property
+    def frame_bytes(self) -> int:
+        return self.payload_bytes + 1
+
+    @property
+    def sequence_modulus(self) -> int:
+        return 1 << self.tag_bits
+
+
+@cache
+def _record_dtype(layout: RecordLayout) -> np.dtype[Any]:
+    codes = []
+    for spec in layout.fields:
+        order = ">" if (spec.endian or layout.endian) == "big" else "<"
+        codes.append(order + _TYPE_CODES[spec.type])
+    return np.dtype(
+        {
+            "names": [f.meaning for f in layout.fields],
+            "formats": codes,
+            "offsets": [f.offset for f in layout.fields],
+            "itemsize": layout.length,
+        }
+    )
+
+
+# --- checksums -----------------------------------------------------------------------------------
+
+
+@cache
+def _crc_byte_table(width: int, poly: int) -> NDArray[np.uint64]:
+    """Classic MSB-first table: CRC of one byte ``b`` with init 0."""
+    mask = (1 << width) - 1
+    top = 1 << (width - 1)
+    table = np.zeros(256, np.uint64)
+    for byte in range(256):
+        crc = byte << (width - 8)
+        for _ in range(8):
+            crc = ((crc << 1) ^ poly) & mask if crc & top else (crc << 1) & mask
+        table[byte] = crc
+    return table
+
+
+@cache
+def _crc_position_tables(width: int, poly: int, init: int, length: int) -> tuple[NDArray[Any], int]:
+    """Per-position tables for a message of ``length`` bytes, and the init term.
+
+    A non-reflected CRC with xorout 0 is affine over GF(2): crc(m) = crc_init(length) ⊕ ⨁_j T_j[m_j],
+    where T_j[b] is the CRC (init 0) of byte b at position j followed by length-1-j zero bytes. So the
+    CRC of many messages is one table lookup and one XOR per byte position, with no carried state.
+    """
+    mask = (1 << width) - 1
+    table = _crc_byte_table(width, poly)
+    shift = np.uint64(width - 8)
+
+    def through_zero_byte(crc: NDArray[np.uint64]) -> NDArray[np.uint64]:
+        return ((crc << np.uint64(8)) & np.uint64(mask)) ^ table[(crc >> shift) & np.uint64(0xFF)]
+
+    dtype = np.uint32 if width == 32 else np.uint8
+    positions = np.empty((length, 256), dtype)
+    current = table.copy()
+    for j in range(length - 1, -1, -1):
+        positions[j] = current
+        current = through_zero_byte(current)
+    init_term = np.array([init], np.uint64)
+    for _ in range(length):
+        init_term = through_zero_byte(init_term)
+    return positions, int(init_term[0])
+
+
+def _crc(messages: U8, width: int, poly: int, init: int) -> NDArray[Any]:
+    tables, init_term = _crc_position_tables(width, poly, init, messages.shape[1])
+    crc = np.full(messages.shape[0], init_term, tables.dtype)
+    for j in range(messages.shape[1]):
+        crc ^= tables[j][messages[:, j]]
+    return crc
+
+
+def crc32_mpeg2(messages: U8) -> NDArray[np.uint32]:
+    """CRC-32/MPEG-2 of each row of an (N, M) uint8 array."""
+    return _crc(messages, 32, 0x04C11DB7, 0xFFFFFFFF)
+
+
+def crc8(messages: U8, poly: int = 0x07, init: int = 0x00) -> NDArray[np.uint8]:
+    """CRC-8 (no reflection, xorout 0) of each row of an (N, M) uint8 array."""
+    return _crc(messages, 8, poly, init)
+
+
+def compute_checksums(spec: ChecksumSpec, frames: U8) -> NDArray[Any]:
+    """The checksum of each frame (rows of ``frames``) per ``spec``, as unsigned integers."""
+    covered = frames[:, spec.start : spec.end]
+    if spec.kind == "crc32_mpeg2":
+        return crc32_mpeg2(covered)
+    if spec.kind == "crc8":
+        return crc8(covered, spec.poly, spec.init)
+    if spec.kind == "xor":
+        return np.bitwise_xor.reduce(covered, axis=1)
+    if spec.kind == "sum":
+        total = covered.sum(axis=1, dtype=np.uint64)
+        return total & np.uint64((1 << (8 * spec.width_bytes)) - 1)
+    raise ValueError(f"checksum kind {spec.kind!r} has no value")
+
+
+def _checksum_dtype(spec: ChecksumSpec, layout_endian: str) -> np.dtype[Any]:
+    order = ">" if (spec.endian or layout_endian) == "big" else "<"
+    return np.dtype(f"{order}u{spec.width}")
+
+
+def _stored_checksums(layout: FrameLayout, frames: U8) -> NDArray[Any]:
+    spec = layout.checksum
+    raw = np.ascontiguousarray(frames[:, spec.offset : spec.offset + spec.width])
+    return raw.reshape(-1).view(_checksum_dtype(spec, layout.endian)).astype(np.uint64)
+
+
+def checksum_ok(layout: FrameLayout, frames: U8) -> NDArray[np.bool_]:
+    """Which rows of ``frames`` (N × layout.length) carry a correct checksum."""
+    if layout.checksum.kind == "none":
+        return np.ones(frames.shape[0], bool)
+    computed = compute_checksums(layout.checksum, frames).astype(np.uint64)
+    return np.asarray(computed == _stored_checksums(layout, frames))
+
+
+# --- loading and checking layouts ----------------------------------------------------------------
+
+
+def _resolve(name_or_path: str | Path) -> Path:
+    text = str(name_or_path)
+    if "/" in text or text.endswith((".yaml", ".yml")):
+        return Path(text)
+    path = PROFILE_DIR / f"{text}.yaml"
+    if not path.exists():
+        known = ", ".join(sorted(p.stem for p in PROFILE_DIR.glob("*.yaml")))
+        raise ConfigError(text, None, "", f"no built-in IMU layout of that name (built in: {known})")
+    return path
+
+
+def _fail(path: Path, index: dict[PathKey, int], key: PathKey, message: str) -> ConfigError:
+    return ConfigError(path, line_of(index, key), format_field(key), message)
+
+
+def _check_record(
+    layout: RecordLayout,
+    path: Path,
+    index: dict[PathKey, int],
+    prefix: PathKey,
+    reserved: list[tuple[int, int, str]],
+    required: tuple[str, ...],
+) -> None:
+    """Fields inside the record, no overlaps, each required meaning exactly once."""
+    seen: dict[str, int] = {}
+    spans = list(reserved)
+    for i, spec in enumerate(layout.fields):
+        key: PathKey = (*prefix, "fields", i)
+        if spec.meaning in seen:
+            raise _fail(
+                path,
+                index,
+                (*key, "meaning"),
+                f"{spec.meaning} appears twice (also fields[{seen[spec.meaning]}])",
+            )
+        seen[spec.meaning] = i
+        size = _type_size(spec.type)
+        if spec.offset + size > layout.length:
+            raise _fail(
+                path,
+                index,
+                (*key, "offset"),
+                f"{spec.type} at {spec.offset} ends at {spec.offset + size}, past the length {layout.length}",
+            )
+        for start, end, what in spans:
+            if spec.offset < end and start < spec.offset + size:
+                raise _fail(
+                    path,
+                    index,
+                    (*key, "offset"),
+                    f"bytes {spec.offset}..{spec.offset + size - 1} overlap {what}",
+                )
+        spans.append((spec.offset, spec.offset + size, f"fields[{i}] ({spec.meaning})"))
+        if spec.meaning in ("status", "sequence") and not _is_integer_type(spec.type):
+            raise _fail(path, index, (*key, "type"), f"{spec.meaning} must be an integer type")
+    for meaning in required:
+        if meaning not in seen:
+            raise _fail(path, index, (*prefix, "fields"), f"a field with meaning {meaning} is required")
+
+
+def _check_frame(layout: FrameLayout, path: Path, index: dict[PathKey, int]) -> None:
+    header = layout.header_bytes
+    if len(header) >= layout.length:
+        raise _fail(
+            path, index, ("header",), f"{len(header)} bytes leave no room in a {layout.length}-byte frame"
+        )
+    spec = layout.checksum
+    reserved = [(0, len(header), "the header")]
+    if spec.kind != "none":
+        if not 0 <= spec.start < spec.end <= layout.length:
+            raise _fail(
+                path,
+                index,
+                ("checksum", "end"),
+                f"range {spec.start}..{spec.end} must lie within 0..{layout.length}",
+            )
+        if spec.offset + spec.width > layout.length:
+            raise _fail(
+                path,
+                index,
+                ("checksum", "offset"),
+                f"a {spec.width}-byte checksum at {spec.offset} ends past the frame",
+            )
+        if spec.offset < spec.end and spec.start < spec.offset + spec.width:
+            raise _fail(
+                path, index, ("checksum", "offset"), "the checksum must not lie inside the bytes it covers"
+            )
+        reserved.append((spec.offset, spec.offset + spec.width, "the checksum"))
+    _check_record(layout, path, index, (), reserved, (*_RECORD_REQUIRED, "sequence"))
+    seq = layout.field("sequence")
+    assert seq is not None
+    if layout.sequence_bits > 8 * _type_size(seq.type):
+        raise _fail(
+            path,
+            index,
+            ("sequence_bits",),
+            f"{layout.sequence_bits} bits do not fit the {seq.type} sequence field",
+        )
+
+
+def _check_can(layout: CanLayout, path: Path, index: dict[PathKey, int]) -> None:
+    if len(set(layout.frame_ids)) != len(layout.frame_ids):
+        raise _fail(path, index, ("frame_ids",), "ids must be distinct")
+    id_limit = 1 << (29 if layout.extended_id else 11)
+    for i, frame_id in enumerate(layout.frame_ids):
+        if not 0 <= frame_id < id_limit:
+            raise _fail(path, index, ("frame_ids", i), f"must be in 0..{id_limit - 1:#x}")
+    if layout.tag_offset > layout.payload_bytes:
+        raise _fail(
+            path,
+            index,
+            ("tag_offset",),
+            f"must be in 0..{layout.payload_bytes} (one byte of a {layout.frame_bytes}-byte frame)",
+        )
+    expected = layout.payload_bytes * len(layout.frame_ids)
+    if layout.record.length != expected:
+        raise _fail(
+            path,
+            index,
+            ("record", "length"),
+            f"must be payload_bytes × frames = {expected}",
+        )
+    _check_record(layout.record, path, index, ("record",), [], _RECORD_REQUIRED)
+    if layout.record.field("sequence") is not None:
+        raise _fail(
+            path, index, ("record", "fields"), "the sequence comes from the tag byte, not a record field"
+        )
+
+
+def _read_transport(name_or_path: str | Path, transport: str) -> tuple[Path, Any, dict[PathKey, int]]:
+    path = _resolve(name_or_path)
+    data, index = read_yaml(path)
+    found = data.get("transport") if isinstance(data, dict) else None
+    if isinstance(data, dict) and found != transport:
+        loader = "load_can_layout" if found == "can" else "load_layout"
+        hint = f"; a {found!r} layout is read by {loader}" if found in ("serial", "can") else ""
+        raise _fail(path, index, ("transport",), f"must be {transport!r} here (got {found!r}){hint}")
+    return path, data, index
+
+
+def load_layout(name_or_path: str | Path) -> FrameLayout:
+    """A serial frame layout: a built-in name (``kvh1750``, ``fogcal_sim``) or a YAML file path."""
+    path, data, index = _read_transport(name_or_path, "serial")
+    layout = validate_data(FrameLayout, data, path, index)
+    _check_frame(layout, path, index)
+    return layout
+
+
+def load_can_layout(name_or_path: str | Path) -> CanLayout:
+    """A CAN layout: a built-in name (``fogcal_sim_can``) or a YAML file path."""
+    path, data, index = _read_transport(name_or_path, "can")
+    layout = validate_data(CanLayout, data, path, index)
+    _check_can(layout, path, index)
+    return layout
+
+
+# --- encoding and decoding -----------------------------------------------------------------------
+
+
+def encode_frames(
+    layout: FrameLayout,
+    seq: NDArray[Any],
+    gyro: F64,
+    accel: F64,
+    temperature_c: F64,
+    status: NDArray[Any],
+) -> bytes:
+    """Frames for N samples (gyro in °/s, accel in g), sequence masked to the layout's width."""
+    sequence = np.asarray(seq, np.int64) & (layout.sequence_modulus - 1)
+    frames = layout.encode_records(gyro, accel, temperature_c, status, sequence)
+    header = layout.header_bytes
+    frames[:, : len(header)] = np.frombuffer(header, np.uint8)
+    spec = layout.checksum
+    if spec.kind != "none":
+        values = compute_checksums(spec, frames).astype(_checksum_dtype(spec, layout.endian))
+        frames[:, spec.offset : spec.offset + spec.width] = values.view(np.uint8).reshape(-1, spec.width)
+    return frames.tobytes()
+
+
+@dataclass(frozen=True)
+class DecodedBlock:
+    """The good frames of one :meth:`BlockDecoder.feed`, in stream order, and what it rejected."""
+
+    sequence: I64  # raw counter values (masked to the layout's width)
+    gyro_dps: F64  # (N, 3)
+    accel_g: F64  # (N, 3)
+    temperature_c: F64
+    status: I64
+    frames: int
+    rejected: int
+    resyncs: int
+
+    def __len__(self) -> int:
+        return self.frames
+
+
+class BlockDecoder:
+    """Stateful, chunking-invariant decoder of a serial frame stream.
+
+    Counters (cumulative): ``frames`` good, ``rejected`` (a header followed by a bad checksum, which is
+    also how a truncated frame shows), ``resyncs`` (runs of bytes skipped to find the next frame;
+    one run may span several feeds), ``bytes`` fed.
+    """
+
+    def __init__(self, layout: FrameLayout) -> None:
+        self.layout = layout
+        self._header = np.frombuffer(layout.header_bytes, np.uint8)
+        self._tail = b""
+        self._skipping = False
+        self.frames = 0
+        self.rejected = 0
+        self.resyncs = 0
+        self.bytes = 0
+
+    def feed(self, data: bytes) -> DecodedBlock:
+        self.bytes += len(data)
+        buf = self._tail + data if self._tail else bytes(data)
+        arr = np.frombuffer(buf, np.uint8)
+        n = arr.size
+        length = self.layout.length
+        candidates = self._find_headers(arr)
+        complete = candidates[candidates + length <= n]
+        windows = (
+            np.lib.stride_tricks.sliding_window_view(arr, length)[complete]
+            if complete.size
+            else np.empty((0, length), np.uint8)
+        )
+        ok = checksum_ok(self.layout, windows)
+        accepted_rows = self._non_overlapping(complete, ok)
+        accepted = complete[accepted_rows]
+
+        end_of_frames = int(accepted[-1]) + length if accepted.size else 0
+        tail_start = self._tail_start(arr, candidates, end_of_frames)
+        self._tail = buf[tail_start:]
+
+        # Candidates that start inside an accepted frame are payload bytes that happen to look like a
+        # header; every other complete candidate that was not accepted is a rejected frame.
+        unaccepted = np.ones(complete.size, bool)
+        unaccepted[accepted_rows] = False
+        not_accepted = complete[unaccepted]
+        if accepted.size and not_accepted.size:
+            k = np.searchsorted(accepted, not_accepted, side="right") - 1
+            inside = (k >= 0) & (not_accepted < accepted[np.maximum(k, 0)] + length)
+            rejected = int(np.count_nonzero(~inside))
+        else:
+            rejected = int(not_accepted.size)
+
+        resyncs = self._count_skips(accepted, length, tail_start)
+        good = windows if accepted_rows.size == windows.shape[0] else windows[accepted_rows]
+        decoded = self.layout.decode_records(good)
+        mask = self.layout.sequence_modulus - 1
+        block = DecodedBlock(
+            sequence=decoded["sequence"] & mask,
+            gyro_dps=decoded["gyro_dps"],
+            accel_g=decoded["accel_g"],
+            temperature_c=decoded["temperature_c"],
+            status=decoded["status"],
+            frames=int(accepted.size),
+            rejected=rejected,
+            resyncs=resyncs,
+        )
+        self.frames += block.frames
+        self.rejected += rejected
+        self.resyncs += resyncs
+        return block
+
+    def _find_headers(self, arr: U8) -> NDArray[np.intp]:
+        hlen = self._header.size
+        if arr.size < hlen:
+            return np.empty(0, np.intp)
+        positions = np.flatnonzero(arr[: arr.size - hlen + 1] == self._header[0])
+        for k in range(1, hlen):
+            positions = positions[arr[positions + k] == self._header[k]]
+        return positions
+
+    def _non_overlapping(self, complete: NDArray[np.intp], ok: NDArray[np.bool_]) -> NDArray[np.intp]:
+        """Rows of ``complete`` to accept: good checksum, earliest first, not overlapping."""
+        rows = np.flatnonzero(ok)
+        length = self.layout.length
+        if rows.size < 2 or np.all(np.diff(complete[rows]) >= length):
+            return rows
+        # A weak checksum (xor, sum, crc8) can pass by chance on a header look-alike; keep the
+        # earliest frame and drop any that would overlap it.
+        kept: list[int] = []
+        next_free = -1
+        for row, start in zip(rows.tolist(), complete[rows].tolist(), strict=True):
+            if start >= next_free:
+                kept.append(row)
+                next_free = start + length
+        return np.asarray(kept, np.intp)
+
+    def _tail_start(self, arr: U8, candidates: NDArray[np.intp], end_of_frames: int) -> int:
+        """Where the bytes to keep for the next feed begin: an incomplete frame or a partial header."""
+        n = arr.size
+        length = self.layout.length
+        pending = candidates[(candidates >= end_of_frames) & (candidates + length > n)]
+        if pending.size:
+            return int(pending[0])
+        hlen = self._header.size
+        for start in range(max(end_of_frames, n - hlen + 1), n):
+            if np.array_equal(arr[start:], self._header[: n - start]):
+                return start
+        return n
+
+    def _count_skips(self, accepted: NDArray[np.intp], length: int, tail_start: int) -> int:
+        """Runs of skipped bytes in [0, tail_start) outside the accepted frames."""
+        starts = np.concatenate(([0], accepted + length))
+        ends = np.concatenate((accepted, [tail_start]))
+        gaps = ends > starts
+        count = int(np.count_nonzero(gaps))
+        if gaps[0] and self._skipping:
+            count -= 1  # the same run of garbage as at the end of the previous feed
+        self._skipping = bool(gaps[-1]) or (self._skipping and accepted.size == 0 and tail_start == 0)
+        return count

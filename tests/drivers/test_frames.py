@@ -1,0 +1,275 @@
+import itertools
+import struct
+import zlib
+from pathlib import Path
+
+import numpy as np
+import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+from drivers.config import ConfigError
+from drivers.frames import (
+    BlockDecoder,
+    FrameLayout,
+    crc8,
+    crc32_mpeg2,
+    encode_frames,
+    load_can_layout,
+    load_layout,
+)
+
+SIM = load_layout("fogcal_sim")
+
+
+def as_rows(*messages: bytes) -> np.ndarray:
+    return np.array([np.frombuffer(m, np.uint8) for m in messages])
+
+
+def crc32_mpeg2_reference(data: bytes) -> int:
+    """CRC-32/MPEG-2 by the bit-reversal identity with zlib's reflected CRC-32."""
+    reflected = bytes(int(f"{b:08b}"[::-1], 2) for b in data)
+    # zlib computes the reflected CRC with init/xorout 0xFFFFFFFF; undo the xorout, reverse the bits.
+    crc = zlib.crc32(reflected) ^ 0xFFFFFFFF
+    return int(f"{crc:032b}"[::-1], 2)
+
+
+def test_crc32_mpeg2_check_value() -> None:
+    assert int(crc32_mpeg2(as_rows(b"123456789"))[0]) == 0x0376E6E7
+
+
+def test_crc8_check_values() -> None:
+    assert int(crc8(as_rows(b"123456789"))[0]) == 0xF4  # CRC-8/SMBUS: poly 0x07, init 0
+    assert int(crc8(as_rows(b"123456789"), poly=0x07, init=0x52)[0]) == 0x99
+
+
+def test_crc32_matches_an_independent_implementation_row_by_row() -> None:
+    rng = np.random.default_rng(3)
+    rows = rng.integers(0, 256, (50, 32), np.uint8)
+    expected = [crc32_mpeg2_reference(row.tobytes()) for row in rows]
+    assert crc32_mpeg2(rows).tolist() == expected
+
+
+def sim_samples(n: int, seed: int = 0) -> tuple[np.ndarray, ...]:
+    rng = np.random.default_rng(seed)
+    return (
+        np.arange(n),
+        rng.normal(0, 50, (n, 3)),
+        rng.normal(0, 1, (n, 3)),
+        rng.uniform(-40, 80, n),
+        np.full(n, 0x77),
+    )
+
+
+def test_sim_layout_round_trip_within_its_resolution() -> None:
+    seq, gyro, accel, temp, status = sim_samples(500)
+    block = BlockDecoder(SIM).feed(encode_frames(SIM, seq, gyro, accel, temp, status))
+    assert block.frames == 500 and block.rejected == 0 and block.resyncs == 0
+    assert block.sequence.tolist() == seq.tolist()
+    np.testing.assert_array_equal(block.gyro_dps, gyro.astype(np.float32).astype(np.float64))
+    np.testing.assert_array_equal(block.accel_g, accel.astype(np.float32).astype(np.float64))
+    assert np.max(np.abs(block.temperature_c - temp)) <= 0.005 + 1e-9
+    assert block.status.tolist() == status.tolist()
+
+
+def test_sequence_is_masked_to_the_counter_width() -> None:
+    _, gyro, accel, temp, status = sim_samples(3)
+    seq = np.array([2**32 - 1, 2**32, 2**32 + 1])
+    block = BlockDecoder(SIM).feed(encode_frames(SIM, seq, gyro, accel, temp, status))
+    assert block.sequence.tolist() == [2**32 - 1, 0, 1]
+
+
+def test_garbage_and_a_corrupt_frame_are_skipped_and_counted() -> None:
+    seq, gyro, accel, temp, status = sim_samples(10)
+    frames = encode_frames(SIM, seq, gyro, accel, temp, status)
+    n = SIM.length
+    corrupt = bytearray(frames[5 * n : 6 * n])
+    corrupt[20] ^= 0x10
+    stream = b"\x01\x02\x03" + frames[: 3 * n] + b"junk" + frames[3 * n : 5 * n] + corrupt + frames[6 * n :]
+    decoder = BlockDecoder(SIM)
+    block = decoder.feed(stream)
+    assert block.sequence.tolist() == [0, 1, 2, 3, 4, 6, 7, 8, 9]
+    assert (decoder.frames, decoder.rejected, decoder.resyncs, decoder.bytes) == (9, 1, 3, len(stream))
+
+
+def test_a_truncated_frame_is_rejected_and_the_next_one_found() -> None:
+    seq, gyro, accel, temp, status = sim_samples(4)
+    frames = encode_frames(SIM, seq, gyro, accel, temp, status)
+    n = SIM.length
+    stream = frames[: n + 17] + frames[2 * n :]  # frame 1 cut after 17 bytes
+    decoder = BlockDecoder(SIM)
+    assert decoder.feed(stream).sequence.tolist() == [0, 2, 3]
+    assert (decoder.rejected, decoder.resyncs) == (1, 1)
+
+
+def test_incomplete_frame_at_the_end_waits_for_the_next_feed() -> None:
+    seq, gyro, accel, temp, status = sim_samples(2)
+    frames = encode_frames(SIM, seq, gyro, accel, temp, status)
+    decoder = BlockDecoder(SIM)
+    assert decoder.feed(frames[:-5]).frames == 1
+    assert decoder.feed(frames[-5:]).sequence.tolist() == [1]
+    assert (decoder.rejected, decoder.resyncs) == (0, 0)
+
+
+def test_a_run_of_garbage_over_several_feeds_is_one_resync() -> None:
+    seq, gyro, accel, temp, status = sim_samples(2)
+    frames = encode_frames(SIM, seq, gyro, accel, temp, status)
+    decoder = BlockDecoder(SIM)
+    decoder.feed(frames[: SIM.length])
+    for _ in range(5):
+        decoder.feed(b"\x00" * 100)
+    decoder.feed(frames[SIM.length :])
+    assert (decoder.frames, decoder.resyncs) == (2, 1)
+
+
+def run_in_chunks(
+    layout: FrameLayout, stream: bytes, cuts: list[int]
+) -> tuple[list[int], np.ndarray, tuple[int, ...]]:
+    decoder = BlockDecoder(layout)
+    seqs: list[int] = []
+    gyros = []
+    bounds = [0, *sorted(c % (len(stream) + 1) for c in cuts), len(stream)]
+    for a, b in itertools.pairwise(bounds):
+        block = decoder.feed(stream[a:b])
+        seqs += block.sequence.tolist()
+        gyros.append(block.gyro_dps)
+    return seqs, np.concatenate(gyros), (decoder.frames, decoder.rejected, decoder.resyncs, decoder.bytes)
+
+
+@settings(max_examples=60, deadline=None)
+@given(
+    cuts=st.lists(st.integers(0, 10_000), max_size=12),
+    flips=st.lists(st.tuples(st.integers(0, 10_000), st.integers(0, 7)), max_size=6),
+    junk=st.lists(st.tuples(st.integers(0, 10_000), st.binary(min_size=1, max_size=60)), max_size=4),
+)
+def test_chunked_corrupted_streams_decode_the_same_and_only_to_true_frames(
+    cuts: list[int], flips: list[tuple[int, int]], junk: list[tuple[int, bytes]]
+) -> None:
+    seq, gyro, accel, temp, status = sim_samples(60, seed=1)
+    stream = bytearray(encode_frames(SIM, seq, gyro, accel, temp, status))
+    for at, burst in junk:
+        at %= len(stream)
+        stream[at:at] = burst
+    for at, bit in flips:
+        stream[at % len(stream)] ^= 1 << bit
+    whole = run_in_chunks(SIM, bytes(stream), [])
+    chunked = run_in_chunks(SIM, bytes(stream), cuts)
+    assert whole[0] == chunked[0]
+    assert whole[2] == chunked[2]
+    np.testing.assert_array_equal(whole[1], chunked[1])
+    # Every frame that comes out is one that went in, unaltered.
+    np.testing.assert_array_equal(whole[1], gyro[whole[0]].astype(np.float32).astype(np.float64))
+    assert len(set(whole[0])) == len(whole[0])
+
+
+@settings(max_examples=100, deadline=None)
+@given(data=st.binary(max_size=2000), headers=st.lists(st.integers(0, 2000), max_size=10))
+def test_random_bytes_never_raise_and_never_yield_frames(data: bytes, headers: list[int]) -> None:
+    stream = bytearray(data)
+    for at in headers:
+        stream[at % (len(stream) + 1) : at % (len(stream) + 1)] = SIM.header_bytes
+    decoder = BlockDecoder(SIM)
+    block = decoder.feed(bytes(stream))
+    assert block.frames == 0 and decoder.frames == 0
+    assert decoder.rejected <= len(headers) + len(stream) // SIM.length
+
+
+def write_layout(tmp_path: Path, text: str) -> Path:
+    path = tmp_path / "layout.yaml"
+    path.write_text(text)
+    return path
+
+
+BEWIS_LIKE = """\
+transport: serial
+name: bewis_like
+length: 28
+endian: little
+header: "AA AA"
+gyro_units: rad_s
+sequence_bits: 8
+fields:
+  - {meaning: sequence, offset: 2, type: u8}
+  - {meaning: status, offset: 3, type: u8}
+  - {meaning: gyro_x, offset: 4, type: i32, scale: 1.0e-8}
+  - {meaning: gyro_y, offset: 8, type: i32, scale: 1.0e-8}
+  - {meaning: gyro_z, offset: 12, type: i32, scale: 1.0e-8}
+  - {meaning: accel_x, offset: 16, type: i16, scale: 1.0e-4}
+  - {meaning: accel_y, offset: 18, type: i16, scale: 1.0e-4}
+  - {meaning: accel_z, offset: 20, type: i16, scale: 1.0e-4}
+  - {meaning: temperature, offset: 22, type: i16, scale: 0.0625, endian: big}
+checksum: {kind: KIND, start: 2, end: 24, offset: 24, width_bytes: 2}
+"""
+
+
+@pytest.mark.parametrize("kind", ["xor", "sum", "crc8"])
+def test_other_checksum_kinds_scales_and_rad_s(tmp_path: Path, kind: str) -> None:
+    text = BEWIS_LIKE.replace("KIND", kind)
+    if kind != "sum":
+        text = text.replace(", width_bytes: 2", "")
+    layout = load_layout(write_layout(tmp_path, text))
+    seq = np.arange(5)
+    gyro = np.array([[1.0, -2.0, 0.5]] * 5)
+    accel = np.array([[0.0, 0.0, 1.0]] * 5)
+    frames = bytearray(encode_frames(layout, seq, gyro, accel, np.full(5, 25.5), np.full(5, 3)))
+    # The test writes the temperature field itself: big-endian int16 in 1/16 °C.
+    assert struct.unpack_from(">h", frames, 22)[0] == round(25.5 * 16)
+    frames[layout.length * 2 + 10] ^= 0x01
+    decoder = BlockDecoder(layout)
+    block = decoder.feed(bytes(frames))
+    assert block.sequence.tolist() == [0, 1, 3, 4]
+    np.testing.assert_allclose(block.gyro_dps, gyro[:4], atol=1e-6 * 180 / np.pi)
+    np.testing.assert_allclose(block.accel_g, accel[:4], atol=1e-4)
+    assert block.temperature_c.tolist() == [25.5] * 4
+    assert decoder.rejected == 1
+
+
+def test_builtin_layouts_load() -> None:
+    kvh = load_layout("kvh1750")
+    assert (kvh.length, kvh.header_bytes, kvh.sequence_bits) == (36, b"\xfe\x81\xff\x55", 7)
+    assert (SIM.length, SIM.sequence_bits) == (40, 32)
+    can_layout = load_can_layout("fogcal_sim_can")
+    assert can_layout.record.length == can_layout.payload_bytes * len(can_layout.frame_ids)
+
+
+@pytest.mark.parametrize(
+    ("change", "where"),
+    [
+        (
+            ("status, offset: 3", "status, offset: 2"),
+            ":10: fields[1].offset: bytes 2..2 overlap fields[0] (sequence)",
+        ),
+        (
+            ("  - {meaning: gyro_y, offset: 8, type: i32, scale: 1.0e-8}\n", ""),
+            ":8: fields: a field with meaning gyro_y is required",
+        ),
+        (
+            ("end: 24, offset: 24", "end: 30, offset: 24"),
+            ":18: checksum.end: range 2..30 must lie within 0..28",
+        ),
+        (('header: "AA AA"', 'header: "AZ"'), ":5: header: must be hex bytes"),
+        (("sequence_bits: 8", "sequence_bits: 9"), ":7: sequence_bits: 9 bits do not fit the u8"),
+        (("type: i16, scale: 0.0625", "type: i16, scale: 0"), ":17: fields[8].scale: must not be 0"),
+        (("gyro_units: rad_s", "gyro_units: rad_s\nbaud: 9600"), ":7: baud: unknown key"),
+        (("meaning: status, offset: 3, type: u8", "meaning: status, offset: 3, type: f32"), "fields[1]"),
+    ],
+)
+def test_bad_layouts_give_one_line_errors(tmp_path: Path, change: tuple[str, str], where: str) -> None:
+    text = BEWIS_LIKE.replace("KIND", "sum")
+    assert change[0] in text
+    path = write_layout(tmp_path, text.replace(*change))
+    with pytest.raises(ConfigError) as info:
+        load_layout(path)
+    message = str(info.value)
+    assert "\n" not in message and message.startswith(str(path))
+    assert where in message
+
+
+def test_unknown_builtin_layout_names_the_built_in_ones() -> None:
+    with pytest.raises(ConfigError, match="built in: fogcal_sim, fogcal_sim_can, kvh1750"):
+        load_layout("kvh9999")
+
+
+def test_a_can_layout_is_not_a_serial_layout() -> None:
+    with pytest.raises(ConfigError, match="transport"):
+        load_layout("fogcal_sim_can")

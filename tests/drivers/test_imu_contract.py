@@ -1,0 +1,242 @@
+"""One contract for every ImuSource: SerialImu over a real pty and CanImu over the python-can virtual
+bus, each against its simulated server, driven like a dry-run (virtual clock, byte barrier)."""
+
+import itertools
+from collections.abc import AsyncIterator
+from dataclasses import dataclass
+
+import numpy as np
+import pytest
+
+from drivers.clock import NS_PER_S, VirtualClock
+from drivers.imu import CanImu, ImuBlock, ImuSource, SampleTimebase, SerialImu
+from simulators.imu_server import (
+    CanImuServer,
+    Dropout,
+    GarbageBurst,
+    ImuFaults,
+    SequenceJump,
+    SerialImuServer,
+)
+from simulators.truth import default_truth
+from simulators.world import World
+
+START_NS = 1_767_225_600 * NS_PER_S
+SEED = 11
+_channels = itertools.count()
+
+
+@dataclass
+class Rig:
+    kind: str
+    clock: VirtualClock
+    world: World
+    server: SerialImuServer | CanImuServer
+    source: ImuSource
+    blocks: list[ImuBlock]
+    raw: list[bytes]
+
+    async def run(self, seconds: float) -> None:
+        await self.clock.sleep(seconds)
+
+    def joined(self, name: str) -> np.ndarray:
+        return np.concatenate([getattr(b, name) for b in self.blocks])
+
+
+async def make_rig(kind: str, faults: ImuFaults | None = None) -> Rig:
+    world = World(default_truth(), SEED, START_NS)
+    clock = VirtualClock(START_NS)
+    source: ImuSource
+    server: SerialImuServer | CanImuServer
+    if kind == "serial":
+        server = SerialImuServer(world, faults=faults)
+        source = SerialImu(server.slave_path, 921600, "fogcal_sim", world.rate_hz, clock)
+    else:
+        channel = f"imu-contract-{next(_channels)}"
+        server = CanImuServer(world, channel, faults=faults)
+        source = CanImu({"interface": "virtual", "channel": channel}, "fogcal_sim_can", world.rate_hz, clock)
+    source.set_anchor(START_NS, 0)
+    rig = Rig(kind, clock, world, server, source, [], [])
+    source.add_listener(rig.blocks.append)
+    source.add_raw_listener(rig.raw.append)
+
+    async def produce(t_ns: int) -> None:
+        await source.wait_for_bytes(await server.produce_until(t_ns))
+
+    clock.add_advance_hook(produce)
+    await source.start()
+    return rig
+
+
+@pytest.fixture(params=["serial", "can"])
+def kind(request: pytest.FixtureRequest) -> str:
+    return str(request.param)
+
+
+@pytest.fixture
+async def rig(kind: str) -> AsyncIterator[Rig]:
+    made = await make_rig(kind)
+    yield made
+    await made.source.stop()
+    made.server.close()
+
+
+def truth(n: int) -> object:
+    return World(default_truth(), SEED, START_NS).imu_samples(0, n)
+
+
+def assert_values_match(rig: Rig, seq: np.ndarray) -> None:
+    expected = truth(int(seq.max()) + 1)
+    np.testing.assert_array_equal(rig.joined("t_ns"), expected.t_ns[seq])  # type: ignore[attr-defined]
+    np.testing.assert_array_equal(
+        rig.joined("gyro_dps"),
+        expected.gyro_dps[seq].astype(np.float32),  # type: ignore[attr-defined]
+    )
+    np.testing.assert_array_equal(
+        rig.joined("accel_g"),
+        expected.accel_g[seq].astype(np.float32),  # type: ignore[attr-defined]
+    )
+    temperature = expected.temperature_c[seq]  # type: ignore[attr-defined]
+    assert np.max(np.abs(rig.joined("temperature_c") - temperature)) <= 0.005 + 1e-9
+    assert set(rig.joined("status").tolist()) == {0x77}
+
+
+async def test_every_sample_arrives_in_order_with_its_values_and_time(rig: Rig) -> None:
+    await rig.run(3.0)
+    seq = rig.joined("seq")
+    n = rig.world.sample_count_until(START_NS + 3 * NS_PER_S)
+    assert seq.tolist() == list(range(n))
+    assert_values_match(rig, seq)
+    c = rig.source.counters
+    assert (c.frames, c.rejected, c.lost, c.resyncs) == (n, 0, 0, 0)
+    assert c.bytes == rig.source.bytes_received == rig.server.counters.bytes_sent
+
+
+async def test_raw_bytes_reach_the_raw_listeners(rig: Rig) -> None:
+    await rig.run(0.5)
+    raw = b"".join(rig.raw)
+    frames = rig.source.counters.frames
+    if rig.kind == "serial":
+        assert len(raw) == rig.server.counters.bytes_sent == frames * 40
+        assert raw[:4] == bytes.fromhex("FCA11B5E")
+    else:
+        assert len(raw) == frames * 4 * (4 + 1 + 8)
+        assert raw[:5] == bytes.fromhex("0000018008")
+
+
+async def test_the_barrier_fails_once_the_source_stops(rig: Rig) -> None:
+    await rig.run(0.1)
+    await rig.source.stop()
+    with pytest.raises(ConnectionError):
+        await rig.source.wait_for_bytes(rig.source.bytes_received + 1)
+
+
+@pytest.mark.parametrize(
+    "faults",
+    [
+        ImuFaults(dropouts=(Dropout(START_NS + NS_PER_S, START_NS + NS_PER_S + 300_000_000),)),
+        ImuFaults(sequence_jumps=(SequenceJump(START_NS + NS_PER_S, 17),)),
+    ],
+    ids=["dropout", "sequence-jump"],
+)
+async def test_counters_under_drop_outs_and_counter_jumps(kind: str, faults: ImuFaults) -> None:
+    rig = await make_rig(kind, faults)
+    try:
+        await rig.run(2.0)
+    finally:
+        await rig.source.stop()
+        rig.server.close()
+    total = rig.world.sample_count_until(START_NS + 2 * NS_PER_S)
+    c = rig.source.counters
+    seq = rig.joined("seq")
+    if faults.dropouts:
+        assert rig.server.counters.dropped_samples == 60
+        assert (c.frames, c.lost, c.rejected) == (total - 60, 60, 0)
+        sent = np.concatenate([np.arange(200), np.arange(260, total)])
+        assert seq.tolist() == sent.tolist()
+        assert_values_match(rig, seq)
+    else:
+        # The reader cannot tell a counter jump from lost frames: it counts them lost and its times
+        # after the jump are late by the jump.
+        assert (c.frames, c.lost, c.rejected) == (total, 17, 0)
+        assert seq[-1] == total - 1 + 17
+
+
+async def test_serial_counters_under_bit_errors_and_garbage() -> None:
+    bursts = {100: 97, 301: 13}  # first sample at or after the burst time: garbage bytes before it
+    faults = ImuFaults(
+        seed=5,
+        bit_error_rate=1e-3,
+        garbage_bursts=(GarbageBurst(START_NS + 500_000_000, 97), GarbageBurst(START_NS + 1_500_000_001, 13)),
+    )
+    rig = await make_rig("serial", faults)
+    try:
+        await rig.run(3.0)
+    finally:
+        await rig.source.stop()
+        rig.server.close()
+    total = rig.world.sample_count_until(START_NS + 3 * NS_PER_S)
+    server = rig.server.counters
+    assert server.garbage_bytes == 110 and len(server.bit_error_offsets) > 10
+
+    # The stream as items in order — ("garbage", first offset, size) or ("frame", k, offset) — and
+    # which bytes of which frame the server flipped.
+    items: list[tuple[str, int, int]] = []
+    offset = 0
+    for k in range(total):
+        if k in bursts:
+            items.append(("garbage", offset, bursts[k]))
+            offset += bursts[k]
+        items.append(("frame", k, offset))
+        offset += 40
+    hits: dict[int, list[int]] = {}
+    for flipped in server.bit_error_offsets:
+        for what, k, at in items:
+            if what == "frame" and at <= flipped < at + 40:
+                hits.setdefault(k, []).append(flipped - at)
+    skipped = [what == "garbage" or k in hits for what, k, _ in items]
+    runs = sum(1 for i, s in enumerate(skipped) if s and (i == 0 or not skipped[i - 1]))
+
+    c = rig.source.counters
+    assert (c.frames, c.lost) == (total - len(hits), len(hits))
+    # A flip in a header hides the frame (skipped bytes); anywhere else the checksum rejects it.
+    assert c.rejected == sum(1 for where in hits.values() if min(where) >= 4)
+    assert c.resyncs == runs
+    seq = rig.joined("seq")
+    assert sorted(set(range(total)) - set(seq.tolist())) == sorted(hits)
+    assert_values_match(rig, seq)
+
+
+async def test_can_incomplete_samples_are_rejected_and_counted() -> None:
+    rig = await make_rig("can", ImuFaults(seed=3, frame_drop_rate=0.01))
+    try:
+        await rig.run(3.0)
+    finally:
+        await rig.source.stop()
+        rig.server.close()
+    total = rig.world.sample_count_until(START_NS + 3 * NS_PER_S)
+    dropped_frames = rig.server.counters.can_frames_dropped
+    assert dropped_frames > 5
+    c = rig.source.counters
+    seq = rig.joined("seq")
+    incomplete = total - seq.size
+    assert 0 < incomplete <= dropped_frames
+    assert (c.frames, c.lost) == (total - incomplete, incomplete)
+    # A sample that lost its every frame is lost without trace; any other incomplete one is rejected.
+    assert c.rejected == incomplete
+    assert_values_match(rig, seq)
+
+
+def test_fitted_anchor_ignores_late_arrivals() -> None:
+    base = SampleTimebase(200.0)
+    period = 5_000_000
+    t0 = 10 * NS_PER_S
+    latencies = [3_000_000, 40_000_000, 1_000_000, 25_000_000, 2_000_000]
+    times = []
+    for k, latency in enumerate(latencies):
+        seq = np.arange(k * 20, (k + 1) * 20)
+        times.append(base.times(seq, t0 + int(seq[-1]) * period + latency))
+    # After the 1 ms arrival the anchor sits 1 ms after the true time, and stays there.
+    assert times[2][0] == t0 + 40 * period + 1_000_000
+    assert times[4][0] == t0 + 80 * period + 1_000_000
+    assert all(np.all(np.diff(t) == period) for t in times)
