@@ -1,0 +1,267 @@
+"""The simulated chamber controller: a pymodbus ``SimDevice`` backed by the simulated world.
+
+The register layout comes from the same chamber profile the driver reads (``watlow_f4t`` by default),
+so every address, type, word order, scale and enum is stated once. Reads of the process value come from
+``world.chamber_state(clock.now_ns())``; set-point and mode writes go to the world at ``clock.now_ns()``.
+Holding registers only (FC 3, 6, 16), unit id 1; an address outside the profile gets exception 2, a
+value the controller would refuse (outside the set-point range, unknown enum, a multi-register value
+written in part) exception 3 — exception 2 for the partial write, as it addresses half a value.
+
+Served over Modbus TCP on 127.0.0.1 and over Modbus RTU on a pty: two ``os.openpty()`` pairs joined by
+an in-process byte pump (a socat pty pair without the extra process); the server opens one slave, the
+client gets the other slave's path.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import contextlib
+import os
+import tty
+from typing import Any, Protocol
+
+from pymodbus import FramerType
+from pymodbus.constants import ExcCodes
+from pymodbus.server import ModbusSerialServer, ModbusTcpServer
+from pymodbus.simulator import DataType, SimData, SimDevice
+
+from drivers.chamber import ChamberFields, chamber_fields
+from drivers.regmap import RegisterField, RegisterMap, decode_field, encode_field, load_register_map
+from simulators.faults import FaultPlan, ModbusFaultInjector
+
+HOLDING_FUNCTIONS = (3, 6, 16)
+
+
+class _World(Protocol):
+    def chamber_state(self, t_ns: int) -> Any: ...
+
+    def set_chamber_setpoint(self, t_ns: int, setpoint_c: float) -> None: ...
+
+    def set_chamber_mode(self, t_ns: int, mode: str) -> None: ...
+
+
+class _NowClock(Protocol):
+    def now_ns(self) -> int: ...
+
+
+class ChamberServer:
+    """A simulated chamber controller speaking a chamber profile over Modbus TCP and/or RTU."""
+
+    def __init__(
+        self,
+        world: _World,
+        clock: _NowClock,
+        *,
+        faults: FaultPlan | None = None,
+        profile: str = "watlow_f4t",
+        unit_id: int = 1,
+    ) -> None:
+        self.world = world
+        self.clock = clock
+        self.regmap: RegisterMap = load_register_map("chamber", profile)
+        self.roles: ChamberFields = chamber_fields(self.regmap)
+        self.unit_id = unit_id
+        self.injector = ModbusFaultInjector(faults, clock)
+        self._tcp: ModbusTcpServer | None = None
+        self._rtu: ModbusSerialServer | None = None
+        self._pump: _PtyPump | None = None
+
+    @property
+    def faults(self) -> FaultPlan | None:
+        return self.injector.plan
+
+    @faults.setter
+    def faults(self, plan: FaultPlan | None) -> None:
+        self.injector.plan = plan
+
+    async def start_tcp(self, host: str = "127.0.0.1", port: int = 0) -> int:
+        """Listen on ``host:port`` (0 picks a free port); return the bound port."""
+        if self._tcp is not None:
+            raise RuntimeError("the TCP server is already running")
+        server = ModbusTcpServer(
+            self._device(), address=(host, port), trace_packet=self.injector.trace_packet
+        )
+        await server.serve_forever(background=True)
+        self._tcp = server
+        self.injector.attach_tcp(server)
+        sockets = server.transport.sockets  # type: ignore[attr-defined]
+        return int(sockets[0].getsockname()[1])
+
+    async def start_rtu(self, *, baudrate: int = 19200) -> str:
+        """Serve Modbus RTU on a pty; return the path the client opens (8N1; ptys ignore the baud rate)."""
+        if self._rtu is not None:
+            raise RuntimeError("the RTU server is already running")
+        pump = _PtyPump()
+        server = ModbusSerialServer(
+            self._device(),
+            framer=FramerType.RTU,
+            port=pump.server_path,
+            baudrate=baudrate,
+            parity="N",
+            stopbits=1,
+            trace_packet=self.injector.trace_packet,
+        )
+        try:
+            await server.serve_forever(background=True)
+        except BaseException:
+            pump.close()
+            raise
+        self._pump = pump
+        self._rtu = server
+        return pump.client_path
+
+    async def stop(self) -> None:
+        """Stop this instance's servers (never the pymodbus class-level singletons)."""
+        if self._tcp is not None:
+            self.injector.detach(self._tcp)
+            await self._tcp.shutdown()
+            self._tcp = None
+        if self._rtu is not None:
+            await self._rtu.shutdown()
+            self._rtu = None
+        if self._pump is not None:
+            self._pump.close()
+            self._pump = None
+
+    # -- the device -----------------------------------------------------------------------------
+
+    def _device(self) -> SimDevice:
+        holding = [_block(f) for f in self.regmap.fields.values() if f.table == "holding"]
+        inputs = [_block(f) for f in self.regmap.fields.values() if f.table == "input"]
+        # SimDevice needs at least one entry per block; an invalid register answers exception 2.
+        placeholder = [SimData(0, count=1, datatype=DataType.INVALID)]
+        return SimDevice(
+            id=self.unit_id,
+            simdata=(
+                [SimData(0, count=1, values=False, datatype=DataType.BITS)],
+                [SimData(0, count=1, values=False, datatype=DataType.BITS)],
+                holding or placeholder,
+                inputs or placeholder,
+            ),
+            action=self._action,
+        )
+
+    async def _action(
+        self,
+        function_code: int,
+        start_address: int,
+        address: int,
+        count: int,
+        registers: list[int],
+        set_values: list[int] | list[bool] | None,
+    ) -> ExcCodes | None:
+        if function_code not in HOLDING_FUNCTIONS:
+            return ExcCodes.ILLEGAL_FUNCTION
+        # pymodbus reads the register back after an FC6 write to build the echo: one request, one decision.
+        if not (function_code == 6 and set_values is None):
+            refused = await self.injector.gate(function_code)
+            if refused is not None:
+                return refused
+        touched = [
+            f
+            for f in self.regmap.fields.values()
+            if f.table == "holding" and f.address < address + count and f.end > address
+        ]
+        t_ns = self.clock.now_ns()
+        if set_values is None:
+            values = self._values(t_ns)
+            for field in touched:
+                if field.name in values:
+                    offset = field.address - start_address
+                    registers[offset : offset + field.count] = encode_field(field, values[field.name])
+            return None
+        return self._write(t_ns, address, [int(v) for v in set_values], touched)
+
+    def _values(self, t_ns: int) -> dict[str, float | int | str]:
+        state = self.world.chamber_state(t_ns)
+        roles = self.roles
+        setpoint = float(state.setpoint_c)
+        values: dict[str, float | int | str] = {
+            roles.air.name: float(state.air_c),
+            roles.setpoint.name: setpoint,
+        }
+        if roles.mode is not None:
+            values[roles.mode.name] = str(state.mode)
+        if roles.alarm is not None:
+            values[roles.alarm.name] = int(state.alarm) if state.alarm else roles.alarm_idle
+        # Read-only companions some controllers expose (F4T: SP range, working SP, active mode).
+        fields = self.regmap.fields
+        if "setpoint_min_c" in fields and roles.setpoint.minimum is not None:
+            values["setpoint_min_c"] = roles.setpoint.minimum
+        if "setpoint_max_c" in fields and roles.setpoint.maximum is not None:
+            values["setpoint_max_c"] = roles.setpoint.maximum
+        if "working_setpoint_c" in fields:
+            # The simulated loop has no set-point ramp: the working set point is the set point.
+            values["working_setpoint_c"] = setpoint
+        if "control_mode_active" in fields and roles.mode is not None:
+            values["control_mode_active"] = values[roles.mode.name]
+        return values
+
+    def _write(
+        self, t_ns: int, address: int, values: list[int], touched: list[RegisterField]
+    ) -> ExcCodes | None:
+        decoded: dict[str, float | int | str] = {}
+        for field in touched:
+            if field.address < address or field.end > address + len(values):
+                return ExcCodes.ILLEGAL_ADDRESS
+            if not field.writable:
+                return ExcCodes.ILLEGAL_ADDRESS
+            offset = field.address - address
+            try:
+                value = decode_field(field, values[offset : offset + field.count])
+                encode_field(field, value)  # the profile's range and enum checks
+            except ValueError:
+                return ExcCodes.ILLEGAL_VALUE
+            decoded[field.name] = value
+        roles = self.roles
+        if roles.mode is not None and decoded.get(roles.mode.name) == "manual":
+            # The simulated loop has no manual output power; the controller refuses the mode.
+            return ExcCodes.ILLEGAL_VALUE
+        for name, value in decoded.items():
+            if name == roles.setpoint.name:
+                self.world.set_chamber_setpoint(t_ns, float(value))
+            elif roles.mode is not None and name == roles.mode.name:
+                self.world.set_chamber_mode(t_ns, str(value))
+        return None
+
+
+def _block(field: RegisterField) -> SimData:
+    return SimData(
+        field.address, count=field.count, values=0, datatype=DataType.REGISTERS, readonly=not field.writable
+    )
+
+
+class _PtyPump:
+    """Two pty pairs joined master to master: whatever one slave's user writes, the other slave reads."""
+
+    def __init__(self) -> None:
+        self._loop = asyncio.get_running_loop()
+        self._server_master, self._server_slave = os.openpty()
+        self._client_master, self._client_slave = os.openpty()
+        for fd in (self._server_slave, self._client_slave):
+            tty.setraw(fd)
+        for fd in (self._server_master, self._client_master):
+            os.set_blocking(fd, False)
+        self.server_path = os.ttyname(self._server_slave)
+        self.client_path = os.ttyname(self._client_slave)
+        self._loop.add_reader(self._server_master, self._forward, self._server_master, self._client_master)
+        self._loop.add_reader(self._client_master, self._forward, self._client_master, self._server_master)
+
+    def _forward(self, source: int, target: int) -> None:
+        try:
+            data = os.read(source, 4096)
+        except (BlockingIOError, InterruptedError):
+            return
+        except OSError:
+            # EIO: nobody has the slave open at the moment; nothing to forward.
+            return
+        with contextlib.suppress(BlockingIOError):
+            # A full pty buffer (nobody reading) loses bytes, like an unread serial line.
+            os.write(target, data)
+
+    def close(self) -> None:
+        for fd in (self._server_master, self._client_master):
+            self._loop.remove_reader(fd)
+        for fd in (self._server_master, self._client_master, self._server_slave, self._client_slave):
+            with contextlib.suppress(OSError):
+                os.close(fd)

@@ -1,0 +1,419 @@
+"""The simulated rate table: the fogcal Modbus map (``drivers/profiles/table``) served over real Modbus TCP.
+
+Built on a pymodbus ``SimDevice`` whose async ``action`` computes every reply (subclassed datastores are
+copied once at server start in pymodbus 3.16 and never called). The register layout, types and limits
+come from the same YAML map the driver reads. Commands act on the :class:`~simulators.world.World` at
+``clock.now_ns()``; reads are ``world.table_state`` at that instant, so one read is one latched snapshot.
+
+Controller behaviour (documented for hosts in ``drivers/TABLE_MAP.md``): a command is carried out only
+when the command word and a sequence number newer than the acknowledged one arrive in one write; writes
+of out-of-range values are refused with exception 3, partial writes of a multi-register value with
+exception 2. The watchdog trips when the host heartbeat has not changed for longer than the timeout
+while the table is enabled: fault 2 and a controlled stop. Under a virtual clock it is checked in a
+clock advance hook, which stops the table at the exact deadline (register the server before anything
+that evaluates the world further, e.g. the IMU server); under a real clock it is checked every controller
+tick (``tick_s``).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from typing import TYPE_CHECKING, cast
+
+from pymodbus.constants import ExcCodes
+from pymodbus.server import ModbusTcpServer
+from pymodbus.simulator import DataType, SimData, SimDevice
+
+from drivers.clock import Clock, Timer, VirtualClock
+from drivers.regmap import RegisterField, decode_field, encode_field, load_register_map, raw_value
+from drivers.table import TableFault, TableMap, table_map
+from simulators.faults import FaultPlan, ModbusFaultInjector
+
+if TYPE_CHECKING:
+    from simulators.world import World
+
+Params = dict[str, float | str]
+
+
+@dataclass(frozen=True)
+class CommandRecord:
+    """A command the simulated controller received with a new sequence number (or a watchdog trip)."""
+
+    t_ns: int
+    command: str
+    params: Params = field(default_factory=dict)
+    result: str = "ACCEPTED"
+
+
+class TableServer:
+    """Simulated single-axis rate table on Modbus TCP (unit ``unit_id``), backed by ``world``."""
+
+    def __init__(
+        self,
+        world: World,
+        clock: Clock,
+        *,
+        max_rate_dps: float | None = None,
+        max_accel_dps2: float | None = None,
+        faults: FaultPlan | None = None,
+        profile: str = "fogcal_table_v1",
+        unit_id: int = 1,
+        tick_s: float = 0.01,
+    ) -> None:
+        if tick_s <= 0:
+            raise ValueError(f"tick_s must be > 0 (got {tick_s})")
+        self.world = world
+        self.clock = clock
+        self.map: TableMap = table_map(load_register_map("table", profile))
+        drive = world.truth.table
+        self.max_rate_dps = self._device_limit("rate_setpoint_dps", max_rate_dps, drive.max_rate_dps)
+        self.max_accel_dps2 = self._device_limit("accel_limit_dps2", max_accel_dps2, drive.max_accel_dps2)
+        self.unit_id = unit_id
+        self.tick_s = tick_s
+        self.injector = ModbusFaultInjector(faults, clock)
+        self.command_log: list[CommandRecord] = []
+        self.boot_ns = clock.now_ns()
+        holding = [f for f in self.map.regmap.fields.values() if f.table == "holding"]
+        self._holding_fields = sorted(holding, key=lambda f: f.address)
+        self._holding = [0] * max(f.end for f in holding)
+        self._enabled = False
+        self._mode = "IDLE"
+        self._ack = 0
+        self._result = "NONE"
+        self._watchdog_tripped = False
+        self._estop_pressed = False
+        self._last_heartbeat_ns = self.boot_ns
+        self._server: ModbusTcpServer | None = None
+        self._ticker: Timer | None = None
+
+    @property
+    def faults(self) -> FaultPlan | None:
+        return self.injector.plan
+
+    @faults.setter
+    def faults(self, plan: FaultPlan | None) -> None:
+        self.injector.plan = plan
+
+    def _device_limit(self, name: str, value: float | None, physical: float) -> float:
+        # The device limit a host sees: at most the map's ceiling and what the simulated drive can do.
+        ceiling = self.map.field(name).maximum
+        assert ceiling is not None, f"{name} needs a maximum in the table map"
+        ceiling = min(ceiling, physical)
+        if value is None:
+            return ceiling
+        if not 0 < value <= ceiling:
+            raise ValueError(f"{name} limit must be in (0, {ceiling:g}] (map and drive limits), got {value}")
+        return value
+
+    # -- lifecycle ------------------------------------------------------------------------------------
+
+    async def start_tcp(self, host: str = "127.0.0.1", port: int = 0) -> int:
+        """Serve on ``host:port`` (0 picks a free port); returns the bound port."""
+        if self._server is not None:
+            raise RuntimeError("table server already started")
+        self._server = ModbusTcpServer(
+            self._device(), address=(host, port), trace_packet=self.injector.trace_packet
+        )
+        await self._server.serve_forever(background=True)
+        self.injector.attach_tcp(self._server)
+        if isinstance(self.clock, VirtualClock):
+            self.clock.add_advance_hook(self._on_advance)
+        else:
+            self._ticker = self.clock.every(self.tick_s, self._on_tick, name="table controller tick")
+        sockets = self._server.transport.sockets  # type: ignore[attr-defined]
+        return int(sockets[0].getsockname()[1])
+
+    async def stop(self) -> None:
+        if self._server is None:
+            return
+        if self._ticker is not None:
+            self._ticker.cancel()
+            self._ticker = None
+        if isinstance(self.clock, VirtualClock):
+            self.clock.remove_advance_hook(self._on_advance)
+        self.injector.detach(self._server)
+        await self._server.shutdown()
+        self._server = None
+
+    def _device(self) -> SimDevice:
+        def block(table: str) -> list[SimData]:
+            fields = sorted(
+                (f for f in self.map.regmap.fields.values() if f.table == table), key=lambda f: f.address
+            )
+            return [SimData(f.address, count=f.count, values=0, datatype=DataType.REGISTERS) for f in fields]
+
+        # Coils and discrete inputs must not be empty lists; the action refuses their function codes.
+        bits = [SimData(0, values=False, datatype=DataType.BITS)]
+        return SimDevice(
+            id=self.unit_id, simdata=(bits, bits, block("holding"), block("input")), action=self._action
+        )
+
+    # -- fault injection --------------------------------------------------------------------------------
+
+    def press_estop(self) -> None:
+        """The hardwired emergency stop: the drive brakes hard, fault 1, ESTOP set until released."""
+        t_ns = self.clock.now_ns()
+        self._estop_pressed = True
+        self.world.table_fault(t_ns, TableFault.ESTOP)
+        self._enabled = False
+        self._mode = "IDLE"
+        self.command_log.append(CommandRecord(t_ns, "ESTOP", {}, "FAULT"))
+
+    def release_estop(self) -> None:
+        """Release the e-stop button; the fault stays latched until RESET_FAULT."""
+        self._estop_pressed = False
+
+    def inject_fault(self, code: TableFault) -> None:
+        """A drive-side fault (OVERSPEED, DRIVE, LIMIT): the table brakes hard and reports ``code``."""
+        if code in (TableFault.NONE, TableFault.ESTOP, TableFault.WATCHDOG):
+            raise ValueError("inject_fault is for drive faults; use press_estop, or stop the heartbeat")
+        t_ns = self.clock.now_ns()
+        self.world.table_fault(t_ns, code)
+        self._enabled = False
+        self._mode = "IDLE"
+        self.command_log.append(CommandRecord(t_ns, f"FAULT_{code.name}", {}, "FAULT"))
+
+    # -- watchdog -------------------------------------------------------------------------------------
+
+    def _watchdog_deadline_ns(self) -> int | None:
+        timeout_ms = self._holding_value("watchdog_timeout_ms")
+        if not timeout_ms or not self._enabled or self._watchdog_tripped:
+            return None
+        return self._last_heartbeat_ns + int(timeout_ms) * 1_000_000
+
+    async def _on_advance(self, t_ns: int) -> None:
+        # Trips only once the deadline is strictly in the past, so a heartbeat exactly at it still counts.
+        deadline = self._watchdog_deadline_ns()
+        if deadline is not None and deadline < t_ns:
+            self._trip_watchdog(deadline)
+
+    async def _on_tick(self) -> None:
+        self._check_watchdog(self.clock.now_ns())
+
+    def _check_watchdog(self, t_ns: int) -> None:
+        deadline = self._watchdog_deadline_ns()
+        if deadline is not None and deadline < t_ns:
+            self._trip_watchdog(t_ns)
+
+    def _trip_watchdog(self, t_ns: int) -> None:
+        accel = self._stop_accel_dps2()
+        self._watchdog_tripped = True
+        self._mode = "IDLE"
+        self.world.table_stop(t_ns, accel)
+        self.command_log.append(CommandRecord(t_ns, "WATCHDOG_STOP", {"accel_limit_dps2": accel}, "FAULT"))
+
+    # -- Modbus ---------------------------------------------------------------------------------------
+
+    async def _action(
+        self,
+        function_code: int,
+        start_address: int,
+        address: int,
+        count: int,
+        registers: list[int],
+        set_values: list[int] | list[bool] | None,
+    ) -> ExcCodes | None:
+        if function_code in (1, 2, 5, 15):
+            return ExcCodes.ILLEGAL_FUNCTION
+        # FC6 and FC23 read back after writing: one request, one fault decision.
+        if not (function_code in (6, 23) and set_values is None):
+            refused = await self.injector.gate(function_code)
+            if refused is not None:
+                return refused
+        t_ns = self.clock.now_ns()
+        self._check_watchdog(t_ns)
+        offset = address - start_address
+        if function_code == 4:
+            snapshot = self._input_registers(t_ns)
+            registers[offset : offset + count] = snapshot[address : address + count]
+            return None
+        if set_values is not None:
+            refused = self._write(t_ns, address, [int(v) for v in set_values])
+            if refused is not None:
+                return refused
+            # The stored values are the final ones: the command word clears itself.
+            cast(list[int], set_values)[:] = self._holding[address : address + count]
+        registers[offset : offset + count] = self._holding[address : address + count]
+        return None
+
+    def _write(self, t_ns: int, address: int, values: list[int]) -> ExcCodes | None:
+        end = address + len(values)
+        touched = [f for f in self._holding_fields if f.address < end and f.end > address]
+        if any(f.address < address or f.end > end for f in touched):
+            return ExcCodes.ILLEGAL_ADDRESS
+        image = list(self._holding)
+        image[address:end] = values
+        decoded: dict[str, float | int | str] = {}
+        for f in touched:
+            value = self._valid_value(f, image[f.address : f.end])
+            if value is None:
+                return ExcCodes.ILLEGAL_VALUE
+            decoded[f.name] = value
+        if ("command" in decoded) != ("command_sequence" in decoded):
+            return ExcCodes.ILLEGAL_VALUE
+        command = None
+        if "command" in decoded:
+            command = self._command_name(int(decoded["command"]))
+            if command is None:
+                return ExcCodes.ILLEGAL_VALUE
+            sequence = int(decoded["command_sequence"])
+            # Serial-number arithmetic (RFC 1982): only a sequence ahead of the acknowledged one is new, so
+            # a late duplicate of an older command is ignored too. An ignored write leaves no trace.
+            if not 0 < (sequence - self._ack) % 0x10000 < 0x8000:
+                return None
+            cmd = self.map.field("command")
+            image[cmd.address : cmd.end] = encode_field(cmd, 0)
+        if "watchdog_timeout_ms" in decoded or (
+            "host_heartbeat" in decoded and decoded["host_heartbeat"] != self._holding_value("host_heartbeat")
+        ):
+            self._last_heartbeat_ns = t_ns
+        self._holding = image
+        if command is not None:
+            self._result = self._execute(t_ns, command)
+            self._ack = int(decoded["command_sequence"])
+        return None
+
+    def _valid_value(self, f: RegisterField, registers: list[int]) -> float | int | str | None:
+        try:
+            value = decode_field(f, registers)
+            raw_value(f, value)
+        except ValueError:
+            return None
+        limit = {
+            "rate_setpoint_dps": self.max_rate_dps,
+            "position_max_rate_dps": self.max_rate_dps,
+            "accel_limit_dps2": self.max_accel_dps2,
+        }.get(f.name)
+        if limit is not None and abs(float(value)) > limit:
+            return None
+        return value
+
+    def _command_name(self, word: int) -> str | None:
+        for name, bit in self.map.command_bits.items():
+            if word == 1 << bit:
+                return name
+        return None
+
+    def _holding_value(self, name: str) -> float | int | str:
+        f = self.map.field(name)
+        return decode_field(f, self._holding[f.address : f.end])
+
+    def _stop_accel_dps2(self) -> float:
+        accel = float(self._holding_value("accel_limit_dps2"))
+        return accel if accel > 0 else self.max_accel_dps2
+
+    # -- the controller -------------------------------------------------------------------------------
+
+    def _fault_code(self, world_fault: int) -> TableFault:
+        if world_fault:
+            return TableFault(world_fault)
+        return TableFault.WATCHDOG if self._watchdog_tripped else TableFault.NONE
+
+    def _execute(self, t_ns: int, command: str) -> str:
+        state = self.world.table_state(t_ns)
+        fault = self._fault_code(state.fault)
+        params: Params = {}
+        result = "ACCEPTED"
+        if command == "STOP":
+            params["accel_limit_dps2"] = accel = self._stop_accel_dps2()
+            # After a fault the drive is already braking; a gentler stop must not override it.
+            if self._enabled and fault == TableFault.NONE and self._mode != "IDLE":
+                self.world.table_stop(t_ns, accel)
+            self._mode = "IDLE"
+        elif command == "RESET_FAULT":
+            if self._estop_pressed:
+                result = "REJECTED_ESTOP"
+            elif state.moving:
+                result = "REJECTED_MOVING"
+            else:
+                if state.fault:
+                    self.world.table_fault(t_ns, TableFault.NONE)
+                self._watchdog_tripped = False
+                self._last_heartbeat_ns = t_ns
+        elif command == "DISABLE":
+            if state.moving:
+                result = "REJECTED_MOVING"
+            else:
+                if self._enabled:
+                    self.world.table_enable(t_ns, False)
+                self._enabled = False
+                self._mode = "IDLE"
+        elif self._estop_pressed or fault == TableFault.ESTOP:
+            result = "REJECTED_ESTOP"
+        elif fault != TableFault.NONE:
+            result = "REJECTED_FAULT"
+        elif command == "ENABLE":
+            if not self._enabled:
+                self.world.table_enable(t_ns, True)
+            self._enabled = True
+            self._last_heartbeat_ns = t_ns
+        elif not self._enabled:
+            result = "REJECTED_NOT_ENABLED"
+        else:
+            result = self._start(t_ns, command, params)
+        self.command_log.append(CommandRecord(t_ns, command, params, result))
+        return result
+
+    def _start(self, t_ns: int, command: str, params: Params) -> str:
+        mode = "POSITION" if command == "HOME" else str(self._holding_value("mode"))
+        accel = float(self._holding_value("accel_limit_dps2"))
+        params.update(mode=mode, accel_limit_dps2=accel)
+        if mode == "IDLE" or accel <= 0:
+            return "REJECTED_PARAMETER"
+        if mode == "RATE":
+            rate = float(self._holding_value("rate_setpoint_dps"))
+            params["rate_setpoint_dps"] = rate
+            self.world.table_rate(t_ns, rate, accel)
+        else:
+            # HOME goes to the index mark at total angle 0, which also unwinds the cable.
+            angle = 0.0 if command == "HOME" else float(self._holding_value("position_setpoint_deg"))
+            max_rate = float(self._holding_value("position_max_rate_dps"))
+            params.update(position_setpoint_deg=angle, position_max_rate_dps=max_rate)
+            if max_rate <= 0:
+                return "REJECTED_PARAMETER"
+            self.world.table_position(t_ns, angle, max_rate, accel)
+        self._mode = mode
+        return "ACCEPTED"
+
+    def _input_registers(self, t_ns: int) -> list[int]:
+        state = self.world.table_state(t_ns)
+        fault = self._fault_code(state.fault)
+        timeout_ms = int(self._holding_value("watchdog_timeout_ms"))
+        heartbeat_fresh = t_ns - self._last_heartbeat_ns <= timeout_ms * 1_000_000
+        flags = {
+            "ENABLED": self._enabled,
+            "MOVING": state.moving,
+            "AT_RATE": state.at_rate and self._mode == "RATE",
+            "IN_POSITION": state.in_position and self._mode == "POSITION",
+            # The simulated encoder is absolute: the angle reference is always valid.
+            "HOMED": True,
+            "FAULT": fault != TableFault.NONE,
+            "ESTOP": self._estop_pressed,
+            "REMOTE": True,
+            "WATCHDOG_OK": timeout_ms > 0 and not self._watchdog_tripped and heartbeat_fresh,
+        }
+        status = sum(
+            1 << self.map.status_bits[name]
+            for name, on in flags.items()
+            if on and name in self.map.status_bits
+        )
+        device_us = (t_ns - self.boot_ns) // 1000
+        values: dict[str, float | int | str] = {
+            "status": status,
+            "fault_code": fault.name,
+            "active_mode": self._mode,
+            "ack_sequence": self._ack,
+            "command_result": self._result,
+            "device_heartbeat": (device_us // round(self.tick_s * 1e6)) & 0xFFFF,
+            "device_time_us": device_us,
+            "angle_deg": state.angle_deg,
+            "rate_dps": state.rate_dps,
+            "commanded_rate_dps": state.commanded_rate_dps,
+            "max_rate_dps": self.max_rate_dps,
+            "max_accel_dps2": self.max_accel_dps2,
+        }
+        image = [0] * max(f.end for f in self.map.regmap.fields.values() if f.table == "input")
+        for f in self.map.regmap.fields.values():
+            if f.table == "input" and f.name in values:
+                image[f.address : f.end] = encode_field(f, values[f.name])
+        return image
