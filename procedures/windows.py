@@ -1,0 +1,216 @@
+"""Segment windows and segment means (DESIGN §6; calibration-math §1.2, §1.6).
+
+A rate segment's window starts after the table has held its plateau rate for the settling time and spans
+exactly an integer number of revolutions, chosen by table angle; the table angle is interpolated to the IMU
+sample times. Over such a window every 1/rev term (horizontal Earth rate, table tilt, azimuth) averages
+out. A static segment's window is the hold after the table has come to rest.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+from typing import Literal
+
+import numpy as np
+from numpy.typing import NDArray
+
+from procedures.segment import Segment, SegmentRecord
+
+MeanMethod = Literal["harmonic", "angle_weighted"]
+
+_NS_PER_S = 1e9
+
+
+class WindowError(ValueError):
+    """A segment without a usable window (too short, never at rate, no table data)."""
+
+
+@dataclass(frozen=True)
+class WindowSettings:
+    """How windows are chosen; the fitter builds it from its options."""
+
+    method: MeanMethod = "harmonic"
+    settle_revolutions: float = 1.0
+    settle_min_s: float = 5.0
+    static_settle_s: float = 2.0
+    min_revolutions: int = 1
+    plateau_tolerance_rel: float = 0.01
+    plateau_tolerance_dps: float = 0.05
+    rest_tolerance_dps: float = 0.05
+
+
+@dataclass(frozen=True)
+class SegmentMean:
+    """One segment reduced to its window mean, the variance of that mean and the 1/rev harmonics.
+
+    ``*_var`` is the variance of the mean from the within-window white noise (estimated from the data);
+    ``*_harmonic`` are the 1/rev cosine and sine coefficients in table angle (zero for a static hold).
+    """
+
+    record: SegmentRecord
+    window_start_ns: int
+    window_end_ns: int
+    revolutions: int
+    rate_dps: float
+    angle_deg: float
+    n_samples: int
+    temperature_c: float
+    gyro_dps: NDArray[np.float64]
+    accel_g: NDArray[np.float64]
+    gyro_var: NDArray[np.float64]
+    accel_var: NDArray[np.float64]
+    gyro_harmonic: NDArray[np.float64]
+    gyro_harmonic_var: NDArray[np.float64]
+    accel_harmonic: NDArray[np.float64]
+
+    @property
+    def duration_s(self) -> float:
+        return (self.window_end_ns - self.window_start_ns) / _NS_PER_S
+
+
+def _longest_run(mask: NDArray[np.bool_]) -> tuple[int, int] | None:
+    """Index range [first, last] of the longest run of True values."""
+    if not mask.any():
+        return None
+    padded = np.concatenate(([False], mask, [False]))
+    edges = np.flatnonzero(np.diff(padded.astype(np.int8)))
+    starts, stops = edges[0::2], edges[1::2]
+    best = int(np.argmax(stops - starts))
+    return int(starts[best]), int(stops[best]) - 1
+
+
+def _white_variance(samples: NDArray[np.float64]) -> NDArray[np.float64]:
+    # First differences remove everything slow (1/rev terms, drift), so this is the per-sample white
+    # noise variance whatever the signal does; for white noise E[(y[n+1]-y[n])²] = 2σ².
+    if samples.shape[0] < 3:
+        raise WindowError("fewer than 3 samples in the window")
+    diffs = np.diff(samples, axis=0)
+    return np.asarray(np.einsum("ij,ij->j", diffs, diffs) / (2.0 * diffs.shape[0]), dtype=np.float64)
+
+
+def _rate_window(segment: Segment, settings: WindowSettings) -> SegmentMean:
+    record = segment.record
+    table = segment.table
+    if len(table) < 2:
+        raise WindowError(f"segment {record.segment_id}: no table states")
+    t_table_s = (table.t_ns - record.start_ns) / _NS_PER_S
+    rate = table.rate_dps
+    peak = float(np.max(np.abs(rate)))
+    if peak <= settings.plateau_tolerance_dps:
+        raise WindowError(f"segment {record.segment_id}: the table never turned")
+    near_peak = np.abs(rate) >= 0.9 * peak
+    direction = 1.0 if float(np.sum(rate[near_peak])) > 0.0 else -1.0
+    plateau_dps = float(np.median(rate[near_peak & (rate * direction > 0.0)]))
+    tolerance = max(settings.plateau_tolerance_rel * abs(plateau_dps), settings.plateau_tolerance_dps)
+    run = _longest_run(np.abs(rate - plateau_dps) <= tolerance)
+    assert run is not None  # the median itself lies within tolerance
+    first, last = run
+    run_t = t_table_s[first : last + 1]
+    run_angle = table.angle_deg[first : last + 1] * direction
+    settle_s = max(settings.settle_revolutions * 360.0 / abs(plateau_dps), settings.settle_min_s)
+    start_s = float(run_t[0]) + settle_s
+    start_angle = float(np.interp(start_s, run_t, run_angle))
+    available_deg = float(run_angle[-1]) - start_angle
+    revolutions = math.floor(available_deg / 360.0 + 1e-9) if start_s < run_t[-1] else 0
+    if revolutions < settings.min_revolutions:
+        raise WindowError(
+            f"segment {record.segment_id}: {max(available_deg, 0.0) / 360.0:.2f} revolutions at rate after "
+            f"settling, {settings.min_revolutions} needed"
+        )
+    end_angle = start_angle + 360.0 * revolutions
+    end_s = float(np.interp(end_angle, run_angle, run_t))
+    measured_rate_dps = direction * (end_angle - start_angle) / (end_s - start_s)
+
+    imu = segment.imu
+    t_imu_s = (imu.t_ns - record.start_ns) / _NS_PER_S
+    lo, hi = np.searchsorted(t_imu_s, [start_s, end_s], side="left")
+    if hi - lo < 3:
+        raise WindowError(f"segment {record.segment_id}: no IMU samples in the window")
+    theta = np.radians(np.interp(t_imu_s[lo:hi], run_t, run_angle))
+    values = np.hstack((imu.gyro_dps[lo:hi], imu.accel_g[lo:hi]))
+    white = _white_variance(values)
+    cos_t, sin_t = np.cos(theta), np.sin(theta)
+    if settings.method == "harmonic":
+        regressors = np.column_stack((np.ones_like(theta), cos_t, sin_t))
+        normal_inv = np.linalg.inv(regressors.T @ regressors)
+        coef = normal_inv @ (regressors.T @ values)
+        coef_var = np.outer(np.diag(normal_inv), white)
+    else:
+        # Trapezoidal weights in angle, the end samples stretched to the window edges so the weights sum
+        # to exactly the window's angle: the mean is then ∫y dθ / Θ.
+        weights = np.empty_like(theta)
+        weights[1:-1] = (theta[2:] - theta[:-2]) / 2.0
+        weights[0] = (theta[1] - theta[0]) / 2.0 + (theta[0] - math.radians(start_angle))
+        weights[-1] = (theta[-1] - theta[-2]) / 2.0 + (math.radians(end_angle) - theta[-1])
+        total = float(np.sum(weights))
+        basis = np.vstack((weights, 2.0 * weights * cos_t, 2.0 * weights * sin_t)) / total
+        coef = basis @ values
+        coef_var = np.outer(np.sum(basis**2, axis=1), white)
+    return SegmentMean(
+        record=record,
+        window_start_ns=record.start_ns + round(start_s * _NS_PER_S),
+        window_end_ns=record.start_ns + round(end_s * _NS_PER_S),
+        revolutions=revolutions,
+        rate_dps=measured_rate_dps,
+        angle_deg=direction * start_angle,
+        n_samples=int(hi - lo),
+        temperature_c=float(np.mean(imu.temperature_c[lo:hi])),
+        gyro_dps=coef[0, :3].copy(),
+        accel_g=coef[0, 3:].copy(),
+        gyro_var=coef_var[0, :3].copy(),
+        accel_var=coef_var[0, 3:].copy(),
+        gyro_harmonic=coef[1:, :3].T.copy(),
+        gyro_harmonic_var=coef_var[1:, :3].T.copy(),
+        accel_harmonic=coef[1:, 3:].T.copy(),
+    )
+
+
+def _static_window(segment: Segment, settings: WindowSettings) -> SegmentMean:
+    record = segment.record
+    table = segment.table
+    if len(table) < 1:
+        raise WindowError(f"segment {record.segment_id}: no table states")
+    t_table_s = (table.t_ns - record.start_ns) / _NS_PER_S
+    run = _longest_run(np.abs(table.rate_dps) <= settings.rest_tolerance_dps)
+    if run is None:
+        raise WindowError(f"segment {record.segment_id}: the table never came to rest")
+    first, last = run
+    imu = segment.imu
+    t_imu_s = (imu.t_ns - record.start_ns) / _NS_PER_S
+    start_s = float(t_table_s[first]) + settings.static_settle_s
+    # A hold runs to the end of its recording: the last at-rest state is only the last poll.
+    end_s = float(t_imu_s[-1]) + 1e-9 if last == len(table) - 1 and len(imu) else float(t_table_s[last])
+    lo, hi = np.searchsorted(t_imu_s, [start_s, end_s], side="left")
+    if hi - lo < 3:
+        raise WindowError(f"segment {record.segment_id}: no IMU samples at rest after settling")
+    values = np.hstack((imu.gyro_dps[lo:hi], imu.accel_g[lo:hi]))
+    white = _white_variance(values)
+    mean = np.mean(values, axis=0)
+    n = int(hi - lo)
+    return SegmentMean(
+        record=record,
+        window_start_ns=int(imu.t_ns[lo]),
+        window_end_ns=int(imu.t_ns[hi - 1]),
+        revolutions=0,
+        rate_dps=0.0,
+        angle_deg=float(np.mean(table.angle_deg[first : last + 1])),
+        n_samples=n,
+        temperature_c=float(np.mean(imu.temperature_c[lo:hi])),
+        gyro_dps=mean[:3].copy(),
+        accel_g=mean[3:].copy(),
+        gyro_var=white[:3] / n,
+        accel_var=white[3:] / n,
+        gyro_harmonic=np.zeros((3, 2)),
+        gyro_harmonic_var=np.zeros((3, 2)),
+        accel_harmonic=np.zeros((3, 2)),
+    )
+
+
+def segment_mean(segment: Segment, settings: WindowSettings) -> SegmentMean:
+    """Reduce a ``rate`` or ``static`` segment to its window mean; :class:`WindowError` if unusable."""
+    if segment.record.kind == "rate":
+        return _rate_window(segment, settings)
+    if segment.record.kind == "static":
+        return _static_window(segment, settings)
+    raise WindowError(f"segment {segment.record.segment_id}: kind {segment.record.kind!r} has no window")

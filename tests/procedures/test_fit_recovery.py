@@ -1,0 +1,103 @@
+"""The fitter against the simulated world: recovery within 4σ, exactness without noise, honest σ."""
+
+from __future__ import annotations
+
+from typing import Any
+
+import numpy as np
+import pytest
+
+from procedures.fit import FitOptions
+from procedures.windows import MeanMethod
+from simulators.scenario import ScenarioPlan
+from simulators.truth import parse_truth
+from tests.procedures.conftest import HONEST_OPTIONS, SeedFit, fit_seed, full_truth
+
+FAMILIES = (
+    ("gyro", "bias_dph"),
+    ("gyro", "scale_factor_ppm"),
+    ("gyro", "misalignment_urad"),
+    ("gyro", "asymmetry_ppm"),
+    ("gyro", "nonlinearity_ppm"),
+    ("accel", "bias_ug"),
+    ("accel", "scale_factor_ppm"),
+    ("accel", "misalignment_urad"),
+)
+
+
+def _off_diagonal(values: np.ndarray) -> np.ndarray:
+    return values[~np.eye(3, dtype=bool)] if values.ndim == 2 else values
+
+
+def _family(point: dict[str, Any], truth: dict[str, Any], group: str, key: str) -> tuple[np.ndarray, ...]:
+    estimate = _off_diagonal(np.array(point[group][key], dtype=float))
+    sigma = _off_diagonal(np.array(point["sigma"][group][key], dtype=float))
+    true = _off_diagonal(np.array(truth[group][key], dtype=float))
+    return estimate, sigma, true
+
+
+def _normalised_errors(fit: SeedFit) -> dict[str, np.ndarray]:
+    point = fit.result.to_json()
+    errors = {}
+    for group, key in FAMILIES:
+        estimate, sigma, true = _family(point, fit.truth, group, key)
+        errors[f"{group}.{key}"] = (estimate - true) / sigma
+    lever = np.array(point["lever_arm_m"])
+    errors["lever_arm_m"] = (lever - np.array(fit.truth["lever_arm_m"])) / np.array(
+        point["sigma"]["lever_arm_m"]
+    )
+    return errors
+
+
+def test_every_coefficient_is_recovered_within_4_sigma_at_the_point_temperature() -> None:
+    plan = ScenarioPlan(setpoints_c=(30.0,))  # the default point: 3 rates ABBA, 60 s statics
+    fit = fit_seed(full_truth(), 7, plan, HONEST_OPTIONS)
+    # Self-heating puts the IMU well away from 20 °C, so the temperature dependence matters.
+    assert fit.result.imu_temperature_c > 30.0
+    assert fit.result.unobservable == ()
+    assert fit.result.passed
+    for name, z in _normalised_errors(fit).items():
+        assert np.all(np.abs(z) < 4.0), f"{name}: {np.round(z, 2)}"
+
+
+NOISE_FREE_TRUTH = """
+gyro: {arw_deg_rthr: 0, bias_instability_dph: 0}
+accel: {vrw_mps_rthr: 0, bias_instability_ug: 0}
+thermal: {ambient_c: 20.0, self_heating_c: 0.0, air_noise_c: 0.0}
+table: {tilt_arcsec: [20, -15], azimuth_deg: 37, rate_error_ppm: 300}
+station: {latitude_deg: 52.0, height_m: 80}
+"""
+
+
+@pytest.mark.parametrize("method", ["harmonic", "angle_weighted"])
+def test_without_noise_at_constant_temperature_the_fit_is_exact(method: MeanMethod) -> None:
+    plan = ScenarioPlan(setpoints_c=(20.0,), soak_s=60.0, restabilise_s=1.0, static_hold_s=20.0)
+    truth = parse_truth(NOISE_FREE_TRUTH, name="noise_free")
+    fit = fit_seed(truth, 1, plan, FitOptions(method=method))
+    point = fit.result.to_json()
+    assert point["imu_temperature_c"] == 20.0
+    # The table turns 300 ppm faster than commanded: only the measured rate gives these numbers.
+    tolerances = {
+        "bias_dph": 0.01,
+        "scale_factor_ppm": 0.1,
+        "misalignment_urad": 0.1,
+        "asymmetry_ppm": 0.1,
+        "nonlinearity_ppm": 0.1,
+        "bias_ug": 0.1,
+    }
+    for group, key in FAMILIES:
+        estimate, _, true = _family(point, fit.truth, group, key)
+        assert np.max(np.abs(estimate - true)) < tolerances.get(key, 0.1), f"{group}.{key}"
+    assert np.max(np.abs(np.array(point["lever_arm_m"]) - fit.truth["lever_arm_m"])) < 1e-6
+    assert fit.result.passed
+
+
+def test_sigma_is_honest_over_seeds(honest_fits: list[SeedFit]) -> None:
+    assert len(honest_fits) >= 20
+    per_family: dict[str, list[np.ndarray]] = {}
+    for fit in honest_fits:
+        for name, z in _normalised_errors(fit).items():
+            per_family.setdefault(name, []).append(z)
+    for name, values in per_family.items():
+        spread = float(np.std(np.concatenate(values)))
+        assert 0.7 <= spread <= 1.5, f"{name}: std of (estimate − truth)/σ = {spread:.2f}"
