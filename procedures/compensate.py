@@ -1,0 +1,153 @@
+"""Apply the temperature-compensated linear error model to IMU samples (DESIGN §4, §6).
+
+    ω_in = (K(I+E))⁻¹(ω_out − D),   a_in = (Ka(I+M))⁻¹(a_out − A0)   at each sample's temperature.
+
+Units: gyro °/s in and out (D in °/h), accelerometer g in and out (A0 in µg); K = 1 + scale_factor_ppm·1e-6,
+E and M in µrad. Nonlinearity and asymmetry are reported by the fitter, not compensated.
+
+Speed without approximation: an IMU's temperature is quantised and changes slowly, so a block of
+samples holds few distinct temperature values. The model and the 3×3 inverses are evaluated exactly
+at each distinct value (runs of equal values found first, then ``np.unique`` over the runs), and every
+sample is corrected with the inverse of its own temperature — the same numbers as a per-sample
+evaluation, at the cost of a gather and a 3×3 product per sample.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Mapping
+from dataclasses import replace
+from typing import Any
+
+import numpy as np
+from numpy.typing import ArrayLike, NDArray
+
+from procedures.tempmodel import TemperatureModel
+
+FloatArray = NDArray[np.float64]
+
+# Samples per block: keeps the gathered per-sample matrices in cache.
+_BLOCK = 1 << 15
+
+
+def _element_names(family: str, array: FloatArray) -> list[str]:
+    if array.ndim == 1:
+        return [f"{family}[{i}]" for i in range(3) if not np.isfinite(array[i])]
+    return [
+        f"{family}[{i}][{j}]" for i in range(3) for j in range(3) if i != j and not np.isfinite(array[i, j])
+    ]
+
+
+class Compensator:
+    """Corrects gyro and accelerometer samples with a :class:`TemperatureModel` (``model``, with the
+    nominal value in place of every undetermined element).
+
+    An element that no point determined (null throughout the model) is compensated with its nominal
+    value (zero bias, zero ppm, zero misalignment) and named in ``uncompensated``.
+    """
+
+    def __init__(self, model: TemperatureModel) -> None:
+        probe = np.array([model.families["gyro.bias_dph"].nodes_c[0]])
+        missing: list[str] = []
+        for family in model.families:
+            missing += _element_names(family, model.evaluate(family, probe)[0])
+        self.uncompensated: tuple[str, ...] = tuple(missing)
+        self.model = TemperatureModel(
+            model.extrapolation,
+            {
+                family: replace(
+                    family_model,
+                    pli_table=np.nan_to_num(family_model.pli_table, nan=0.0),
+                    polynomials={
+                        name: None if c is None else np.nan_to_num(c, nan=0.0)
+                        for name, c in family_model.polynomials.items()
+                    },
+                    constant=np.nan_to_num(family_model.constant, nan=0.0),
+                )
+                for family, family_model in model.families.items()
+            },
+        )
+
+    @classmethod
+    def from_calibration(cls, cal_json: Mapping[str, Any]) -> Compensator:
+        """From a calibration.json object (its ``temperature_model``)."""
+        if "temperature_model" not in cal_json:
+            raise ValueError("calibration: no temperature_model")
+        return cls(TemperatureModel.from_json(cal_json["temperature_model"]))
+
+    def coefficients(self, temps_c: ArrayLike) -> tuple[FloatArray, FloatArray, FloatArray, FloatArray]:
+        """At ``temps_c`` (U,): gyro bias °/s (U,3), (K(I+E))⁻¹ (U,3,3), accel bias g (U,3), (Ka(I+M))⁻¹."""
+        temps = np.atleast_1d(np.asarray(temps_c, dtype=np.float64))
+        result: list[FloatArray] = []
+        for sensor, bias_key, bias_scale in (("gyro", "bias_dph", 1.0 / 3600.0), ("accel", "bias_ug", 1e-6)):
+            bias = self.model.evaluate(f"{sensor}.{bias_key}", temps) * bias_scale
+            scale = 1.0 + self.model.evaluate(f"{sensor}.scale_factor_ppm", temps) * 1e-6
+            misalignment = self.model.evaluate(f"{sensor}.misalignment_urad", temps) * 1e-6
+            # (K(I+E))⁻¹ = (I+E)⁻¹ K⁻¹: scale the columns of the inverse of I+E by 1/K.
+            inverse = _inverse3(np.eye(3) + misalignment) / scale[:, None, :]
+            result += [bias, inverse]
+        return result[0], result[1], result[2], result[3]
+
+    def compensate(
+        self, gyro_dps: ArrayLike, accel_g: ArrayLike, temperature_c: ArrayLike
+    ) -> tuple[FloatArray, FloatArray]:
+        """Compensated (gyro °/s (N,3), accel g (N,3)) for samples (N,3), (N,3) at temperatures (N,)."""
+        gyro = np.asarray(gyro_dps, dtype=np.float64)
+        accel = np.asarray(accel_g, dtype=np.float64)
+        temps = np.asarray(temperature_c, dtype=np.float64)
+        n = temps.shape[0] if temps.ndim == 1 else -1
+        if temps.ndim != 1 or gyro.shape != (n, 3) or accel.shape != (n, 3):
+            raise ValueError(
+                f"compensate: need gyro_dps (N,3), accel_g (N,3), temperature_c (N,); "
+                f"got {gyro.shape}, {accel.shape}, {temps.shape}"
+            )
+        gyro_out = np.empty_like(gyro)
+        accel_out = np.empty_like(accel)
+        for start in range(0, n, _BLOCK):
+            stop = min(start + _BLOCK, n)
+            block_temps = temps[start:stop]
+            run_starts = np.flatnonzero(np.concatenate(([True], block_temps[1:] != block_temps[:-1])))
+            distinct, run_code = np.unique(block_temps[run_starts], return_inverse=True)
+            code = np.repeat(run_code, np.diff(np.append(run_starts, stop - start)))
+            gyro_bias, gyro_inverse, accel_bias, accel_inverse = self.coefficients(distinct)
+            _apply(gyro[start:stop], gyro_bias, gyro_inverse, code, gyro_out[start:stop])
+            _apply(accel[start:stop], accel_bias, accel_inverse, code, accel_out[start:stop])
+        return gyro_out, accel_out
+
+
+def _inverse3(matrix: FloatArray) -> FloatArray:
+    """Inverses of (U,3,3) matrices by cofactors: exact to rounding, and much faster than a LAPACK call
+    per matrix for many small ones."""
+    a, b, c = matrix[:, 0, 0], matrix[:, 0, 1], matrix[:, 0, 2]
+    d, e, f = matrix[:, 1, 0], matrix[:, 1, 1], matrix[:, 1, 2]
+    g, h, i = matrix[:, 2, 0], matrix[:, 2, 1], matrix[:, 2, 2]
+    inverse = np.empty_like(matrix)
+    inverse[:, 0, 0] = e * i - f * h
+    inverse[:, 1, 0] = f * g - d * i
+    inverse[:, 2, 0] = d * h - e * g
+    inverse[:, 0, 1] = c * h - b * i
+    inverse[:, 1, 1] = a * i - c * g
+    inverse[:, 2, 1] = b * g - a * h
+    inverse[:, 0, 2] = b * f - c * e
+    inverse[:, 1, 2] = c * d - a * f
+    inverse[:, 2, 2] = a * e - b * d
+    determinant = a * inverse[:, 0, 0] + b * inverse[:, 1, 0] + c * inverse[:, 2, 0]
+    inverse /= determinant[:, None, None]
+    return inverse
+
+
+def _apply(
+    samples: FloatArray, bias: FloatArray, inverse: FloatArray, code: NDArray[np.intp], out: FloatArray
+) -> None:
+    """out[n] = inverse[code[n]] @ (samples[n] - bias[code[n]]), by columns (1-D gathers are several
+    times faster than gathering (n,3,3) matrices for einsum)."""
+    bias_columns = bias.T
+    inverse_columns = inverse.reshape(-1, 9).T
+    centred = [samples[:, j] - bias_columns[j].take(code) for j in range(3)]
+    for i in range(3):
+        row = inverse_columns[3 * i].take(code)
+        row *= centred[0]
+        for j in (1, 2):
+            term = inverse_columns[3 * i + j].take(code)
+            term *= centred[j]
+            row += term
+        out[:, i] = row

@@ -1,0 +1,170 @@
+"""Noise terms from static data: overlapping Allan deviation and the IEEE 952 Annex C read-offs.
+
+allantools computes σ(τ) (``oadev``, ``data_type="freq"``: the samples are rates, the label does not
+change the units). The coefficients are ours:
+
+- random walk (ARW, VRW): a line of slope −½ in log σ–log τ fitted over the short-τ region where the
+  local slope is close to −½, read at τ = 1 s; N[°/√h] = 60·N[°/√s].
+- bias instability: the flat floor (a slope-0 fit around the minimum), B = floor/0.664
+  (0.664 = √(2 ln 2/π)). A record too short to reach the floor gives σ at its longest τ, so B is
+  then an upper bound; ``*_tau_s`` says where the minimum was.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+from typing import Any
+
+import allantools
+import numpy as np
+from numpy.typing import ArrayLike, NDArray
+
+from procedures.earth import G0_MPS2
+
+FloatArray = NDArray[np.float64]
+
+BIAS_INSTABILITY_FACTOR = math.sqrt(2.0 * math.log(2.0) / math.pi)
+# σ(τ) has too few clusters to mean much beyond this fraction of the record.
+_MAX_TAU_FRACTION = 0.1
+_TAUS_PER_DECADE = 8
+# A local log-log slope within this of −½ counts as white-noise dominated.
+_WHITE_SLOPE_TOLERANCE = 0.1
+_MIN_SAMPLES = 100
+# σ within this factor of its minimum counts as the bias-instability floor.
+_FLOOR_BAND = 1.2
+
+
+@dataclass
+class AllanCurve:
+    """σ(τ) of three axes: ``taus_s`` (K,), ``deviation`` (K, 3) in the curve's units, ``pairs`` (K, 3)."""
+
+    taus_s: FloatArray
+    deviation: FloatArray
+    pairs: NDArray[np.int64]
+    units: str
+
+    def to_json(self) -> dict[str, Any]:
+        return {
+            "taus_s": [float(t) for t in self.taus_s],
+            "deviation": [[float(v) for v in row] for row in self.deviation],
+            "units": self.units,
+        }
+
+
+def allan_deviation(rates: ArrayLike, rate_hz: float, units: str) -> AllanCurve:
+    """Overlapping Allan deviation of (N, 3) rate samples at log-spaced τ up to a tenth of the record."""
+    samples = np.asarray(rates, dtype=np.float64)
+    if samples.ndim != 2 or samples.shape[1] != 3:
+        raise ValueError(f"allan_deviation: need an (N, 3) array, got shape {samples.shape}")
+    if samples.shape[0] < _MIN_SAMPLES:
+        raise ValueError(f"allan_deviation: need at least {_MIN_SAMPLES} samples, got {samples.shape[0]}")
+    if not (math.isfinite(rate_hz) and rate_hz > 0):
+        raise ValueError(f"allan_deviation: rate_hz must be > 0 (got {rate_hz!r})")
+    max_m = max(1, int(samples.shape[0] * _MAX_TAU_FRACTION))
+    decades = math.log10(max_m)
+    m = np.unique(np.round(np.logspace(0, decades, int(decades * _TAUS_PER_DECADE) + 1)).astype(np.int64))
+    taus = m / rate_hz
+    deviation = np.empty((m.size, 3))
+    pairs = np.empty((m.size, 3), dtype=np.int64)
+    for axis in range(3):
+        taus_out, dev, _err, n = allantools.oadev(samples[:, axis], rate=rate_hz, data_type="freq", taus=taus)
+        if taus_out.size != m.size:
+            raise ValueError("allan_deviation: allantools dropped τ values; record too short")
+        deviation[:, axis] = dev
+        pairs[:, axis] = n
+    return AllanCurve(taus, deviation, pairs, units)
+
+
+def random_walk_coefficient(taus_s: FloatArray, deviation: FloatArray, pairs: NDArray[np.int64]) -> float:
+    """σ at τ = 1 s of the slope −½ line fitted over the white-noise region (units of σ·√s)."""
+    log_tau, log_sigma = np.log(taus_s), np.log(deviation)
+    slopes = np.diff(log_sigma) / np.diff(log_tau)
+    white = np.abs(slopes + 0.5) <= _WHITE_SLOPE_TOLERANCE
+    # The contiguous white region from the shortest τ: both ends of each accepted segment count.
+    end = int(np.argmin(white)) if not white.all() else white.size
+    count = max(end + 1, 2)
+    # Var(log σ) grows like τ (fewer independent clusters): weight 1/τ.
+    weights = 1.0 / taus_s[:count]
+    intercept = np.sum(weights * (log_sigma[:count] + 0.5 * log_tau[:count])) / np.sum(weights)
+    return float(np.exp(intercept))
+
+
+def bias_instability(taus_s: FloatArray, deviation: FloatArray) -> tuple[float, float]:
+    """(B in σ's units, τ of the floor's minimum in s): the slope-0 level fitted to the floor/0.664.
+
+    The floor is the contiguous run of τ around the minimum with σ within ``_FLOOR_BAND`` of it; the
+    level is the 1/τ-weighted mean of log σ there, less biased than the minimum of noisy estimates.
+    """
+    k = int(np.argmin(deviation))
+    in_band = deviation <= deviation[k] * _FLOOR_BAND
+    low = k
+    while low > 0 and in_band[low - 1]:
+        low -= 1
+    high = k
+    while high < deviation.size - 1 and in_band[high + 1]:
+        high += 1
+    weights = 1.0 / taus_s[low : high + 1]
+    level = np.exp(np.sum(weights * np.log(deviation[low : high + 1])) / np.sum(weights))
+    return float(level / BIAS_INSTABILITY_FACTOR), float(taus_s[k])
+
+
+@dataclass
+class NoiseResult:
+    gyro_arw_deg_rthr: FloatArray
+    gyro_bias_instability_dph: FloatArray
+    gyro_bias_instability_tau_s: FloatArray
+    accel_vrw_mps_rthr: FloatArray
+    accel_bias_instability_ug: FloatArray
+    accel_bias_instability_tau_s: FloatArray
+    gyro_curve: AllanCurve
+    accel_curve: AllanCurve
+    record_s: float
+    rate_hz: float
+
+    def to_json(self) -> dict[str, Any]:
+        """The ``noise`` object of calibration.json (curves not included: see ``curves_json``)."""
+        return {
+            "record_s": self.record_s,
+            "rate_hz": self.rate_hz,
+            "gyro_arw_deg_rthr": [float(v) for v in self.gyro_arw_deg_rthr],
+            "gyro_bias_instability_dph": [float(v) for v in self.gyro_bias_instability_dph],
+            "gyro_bias_instability_tau_s": [float(v) for v in self.gyro_bias_instability_tau_s],
+            "accel_vrw_mps_rthr": [float(v) for v in self.accel_vrw_mps_rthr],
+            "accel_bias_instability_ug": [float(v) for v in self.accel_bias_instability_ug],
+            "accel_bias_instability_tau_s": [float(v) for v in self.accel_bias_instability_tau_s],
+        }
+
+    def curves_json(self) -> dict[str, Any]:
+        return {"gyro": self.gyro_curve.to_json(), "accel": self.accel_curve.to_json()}
+
+
+def _terms(curve: AllanCurve) -> tuple[FloatArray, FloatArray, FloatArray]:
+    walk = np.array(
+        [random_walk_coefficient(curve.taus_s, curve.deviation[:, a], curve.pairs[:, a]) for a in range(3)]
+    )
+    floors = [bias_instability(curve.taus_s, curve.deviation[:, a]) for a in range(3)]
+    return walk, np.array([f[0] for f in floors]), np.array([f[1] for f in floors])
+
+
+def analyse_noise(gyro_dps: ArrayLike, accel_g: ArrayLike, rate_hz: float) -> NoiseResult:
+    """Noise terms of a static record: gyro °/s and accelerometer g samples (N, 3) at ``rate_hz``."""
+    gyro = np.asarray(gyro_dps, dtype=np.float64)
+    accel = np.asarray(accel_g, dtype=np.float64)
+    gyro_curve = allan_deviation(gyro * 3600.0, rate_hz, "deg/h")
+    accel_curve = allan_deviation(accel * 1e6, rate_hz, "ug")
+    gyro_walk_dph_rts, gyro_floor_dph, gyro_tau = _terms(gyro_curve)
+    accel_walk_ug_rts, accel_floor_ug, accel_tau = _terms(accel_curve)
+    # (°/h)·√s → °/√h: ÷60;  µg·√s → m/s/√h: ×1e-6·g0·60.
+    return NoiseResult(
+        gyro_arw_deg_rthr=gyro_walk_dph_rts / 60.0,
+        gyro_bias_instability_dph=gyro_floor_dph,
+        gyro_bias_instability_tau_s=gyro_tau,
+        accel_vrw_mps_rthr=accel_walk_ug_rts * 1e-6 * G0_MPS2 * 60.0,
+        accel_bias_instability_ug=accel_floor_ug,
+        accel_bias_instability_tau_s=accel_tau,
+        gyro_curve=gyro_curve,
+        accel_curve=accel_curve,
+        record_s=float(gyro.shape[0] / rate_hz),
+        rate_hz=float(rate_hz),
+    )
