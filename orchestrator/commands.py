@@ -1,0 +1,457 @@
+"""The sub-commands behind ``fogcal``: campaign set-up, device construction, run, resume, status, fit.
+
+A lab run and a dry-run share everything here: the same drivers are built from a station file, and only
+the far end differs (the lab's chamber, table and IMU, or the simulated lab of ``orchestrator.simlab``).
+"""
+
+from __future__ import annotations
+
+import asyncio
+import contextlib
+import hashlib
+import json
+import logging
+import signal
+import sys
+from collections.abc import Awaitable, Callable
+from dataclasses import dataclass, field
+from importlib.metadata import PackageNotFoundError, version
+from pathlib import Path
+from typing import Any
+
+from drivers.chamber import ModbusChamber
+from drivers.clock import Clock, RealClock
+from drivers.config import ConfigError, parse_yaml
+from drivers.imu import CanImu, ImuSource, SerialImu
+from drivers.modbus import ModbusLink
+from drivers.operator import CommandOperator, FixtureOperator, Operator
+from drivers.regmap import load_register_map
+from drivers.station import CanTransport, RtuTransport, Station, load_station
+from drivers.table import ModbusRateTable
+from orchestrator.cli import EXIT_BAD_INPUT, EXIT_OK, EXIT_QUALITY, EXIT_RESUMABLE, UsageError
+from orchestrator.engine import CampaignStopped, Devices, Engine, quality_failures, write_atomic
+from orchestrator.journal import Journal
+from orchestrator.terminal_operator import TerminalOperator
+from orchestrator.view import make_view
+from procedures.earth import normal_gravity_mps2
+from procedures.plan import build_plan
+from procedures.schema import Procedure, builtin_procedure_path, check_against_station, procedure_from_data
+from procedures.segment import StationInfo
+
+log = logging.getLogger("fogcal")
+
+PROCEDURE_FILE = "procedure.yaml"
+STATION_FILE = "station.yaml"
+LOG_FILE = "fogcal.log"
+
+
+def software_version() -> str:
+    try:
+        return version("fogcal")
+    except PackageNotFoundError:
+        return "0+unknown"
+
+
+def sha256_text(text: str) -> str:
+    return hashlib.sha256(text.encode("utf-8")).hexdigest()
+
+
+def resolve_procedure_path(name_or_path: str | Path) -> Path:
+    """A procedure file path, or the path of a built-in procedure by name."""
+    path = Path(name_or_path)
+    if path.suffix in {".yaml", ".yml"} or path.exists() or "/" in str(name_or_path):
+        if not path.is_file():
+            raise UsageError(f"{name_or_path}: no such procedure file")
+        return path
+    try:
+        return builtin_procedure_path(str(name_or_path))
+    except (KeyError, ValueError, FileNotFoundError):
+        raise UsageError(
+            f"{name_or_path}: not a file and not a built-in procedure "
+            "(full_temperature_tripartite, six_position, quick)"
+        ) from None
+
+
+def read_text(path: Path) -> str:
+    try:
+        return path.read_text(encoding="utf-8")
+    except OSError as exc:
+        raise ConfigError(path, None, "", f"cannot read ({exc.strerror})") from None
+    except UnicodeDecodeError:
+        raise ConfigError(path, None, "", "not UTF-8 text") from None
+
+
+def load_procedure_text(text: str, name: str) -> Procedure:
+    data, index = parse_yaml(text, name=name)
+    return procedure_from_data(data, name, index)
+
+
+def station_info(station: Station) -> StationInfo:
+    gravity = station.gravity_mps2
+    if gravity is None:
+        gravity = normal_gravity_mps2(station.latitude_deg, station.height_m)
+    return StationInfo(station.latitude_deg, station.height_m, gravity)
+
+
+@dataclass
+class DeviceSet:
+    """The drivers of one station and how to close them."""
+
+    devices: Devices
+    links: list[ModbusLink] = field(default_factory=list)
+
+    def retries(self) -> int:
+        return sum(link.counters.retries for link in self.links)
+
+    async def connect(self) -> None:
+        d = self.devices
+        await d.chamber.connect()
+        await d.table.connect()
+        await d.imu.start()
+
+    async def close(self) -> None:
+        d = self.devices
+        for closer in (d.imu.stop, d.table.close, d.chamber.close, d.operator.close):
+            try:
+                await asyncio.wait_for(closer(), 10.0)
+            except Exception as exc:
+                log.warning("closing a device failed: %s", exc)
+
+
+def build_devices(station: Station, clock: Clock, *, operator: Operator | None = None) -> DeviceSet:
+    """The real drivers for ``station`` (used unchanged in a dry-run against the simulated lab)."""
+    ch = station.chamber
+    if isinstance(ch.transport, RtuTransport):
+        chamber_link = ModbusLink(
+            name="chamber",
+            transport="rtu",
+            serial_port=ch.transport.port,
+            baudrate=ch.transport.baudrate,
+            parity=ch.transport.parity,
+            stopbits=ch.transport.stopbits,
+            unit_id=ch.transport.unit_id,
+            timeout_s=ch.timeout_s,
+            read_retries=ch.retries,
+        )
+    else:
+        chamber_link = ModbusLink(
+            name="chamber",
+            transport="tcp",
+            host=ch.transport.host,
+            port=ch.transport.port,
+            unit_id=ch.transport.unit_id,
+            timeout_s=ch.timeout_s,
+            read_retries=ch.retries,
+        )
+    chamber = ModbusChamber(chamber_link, load_register_map("chamber", ch.profile), clock)
+    tb = station.table
+    table_link = ModbusLink(
+        name="table",
+        transport="tcp",
+        host=tb.transport.host,
+        port=tb.transport.port,
+        unit_id=tb.transport.unit_id,
+        timeout_s=tb.timeout_s,
+        read_retries=tb.retries,
+    )
+    table = ModbusRateTable(
+        table_link,
+        load_register_map("table", tb.profile),
+        clock,
+        heartbeat_period_s=tb.heartbeat_period_s,
+        watchdog_timeout_s=tb.watchdog_timeout_s,
+        poll_period_s=tb.poll_period_s,
+    )
+    imu_cfg = station.imu
+    imu: ImuSource
+    if isinstance(imu_cfg.transport, CanTransport):
+        imu = CanImu(
+            {
+                "interface": imu_cfg.transport.interface,
+                "channel": imu_cfg.transport.channel,
+                "bitrate": imu_cfg.transport.bitrate,
+            },
+            imu_cfg.frame_layout,
+            imu_cfg.rate_hz,
+            clock,
+        )
+    else:
+        imu = SerialImu(
+            imu_cfg.transport.port, imu_cfg.transport.baudrate, imu_cfg.frame_layout, imu_cfg.rate_hz, clock
+        )
+    if operator is None:
+        operator = build_operator(station)
+    return DeviceSet(Devices(chamber, table, imu, operator, clock), [chamber_link, table_link])
+
+
+def build_operator(station: Station) -> Operator:
+    op = station.operator
+    if op.kind == "command":
+        return CommandOperator(op.argv, timeout_s=op.timeout_s)
+    if op.kind == "fixture":
+        return FixtureOperator(op.host, op.port, timeout_s=op.timeout_s)
+    return TerminalOperator(operator_name=op.name)
+
+
+# -- campaign directories ------------------------------------------------------------------------------
+
+
+@dataclass
+class Campaign:
+    """A campaign directory's inputs as used: the texts, their hashes and the validated models."""
+
+    dir: Path
+    procedure_text: str
+    station_text: str
+    procedure: Procedure
+    station: Station
+
+    @property
+    def procedure_sha256(self) -> str:
+        return sha256_text(self.procedure_text)
+
+    @property
+    def station_sha256(self) -> str:
+        return sha256_text(self.station_text)
+
+
+def ensure_new_campaign_dir(out_dir: Path) -> None:
+    """Refuse a directory that already holds a campaign, and an unwritable one, before anything starts."""
+    if out_dir.exists() and not out_dir.is_dir():
+        raise UsageError(f"{out_dir}: exists and is not a directory")
+    if (out_dir / "journal.sqlite").exists():
+        raise UsageError(f"{out_dir}: already holds a campaign; continue it with 'fogcal resume {out_dir}'")
+    try:
+        out_dir.mkdir(parents=True, exist_ok=True)
+        probe = out_dir / ".fogcal-write-test"
+        probe.write_bytes(b"x")
+        probe.unlink()
+    except OSError as exc:
+        raise UsageError(f"{out_dir}: cannot write the campaign directory ({exc.strerror})") from None
+
+
+def setup_logging(campaign_dir: Path) -> None:
+    handler = logging.FileHandler(campaign_dir / LOG_FILE, encoding="utf-8")
+    handler.setFormatter(logging.Formatter("%(asctime)s %(levelname)s %(name)s: %(message)s"))
+    root = logging.getLogger("fogcal")
+    root.setLevel(logging.INFO)
+    for old in [h for h in root.handlers if isinstance(h, logging.FileHandler)]:
+        root.removeHandler(old)
+        old.close()
+    root.addHandler(handler)
+
+
+def write_campaign_inputs(campaign: Campaign) -> None:
+    write_atomic(campaign.dir / PROCEDURE_FILE, campaign.procedure_text)
+    write_atomic(campaign.dir / STATION_FILE, campaign.station_text)
+
+
+def load_campaign_dir(campaign_dir: Path) -> Campaign:
+    """The procedure and station a campaign was started with (its own copies)."""
+    procedure_path = campaign_dir / PROCEDURE_FILE
+    station_path = campaign_dir / STATION_FILE
+    if not (campaign_dir / "journal.sqlite").exists():
+        raise UsageError(f"{campaign_dir}: no campaign here (no journal.sqlite)")
+    procedure_text = read_text(procedure_path)
+    station_text = read_text(station_path)
+    procedure = load_procedure_text(procedure_text, str(procedure_path))
+    station = load_station(station_path)
+    return Campaign(campaign_dir, procedure_text, station_text, procedure, station)
+
+
+# -- running -------------------------------------------------------------------------------------------
+
+
+async def run_engine(
+    campaign: Campaign,
+    journal: Journal,
+    device_set: DeviceSet,
+    *,
+    on_started: Callable[[], Awaitable[None]] | None = None,
+) -> int:
+    """Connect, run the engine, close; map the outcome to an exit code."""
+    plan = build_plan(campaign.procedure)
+    view = make_view(plan)
+    loop = asyncio.get_running_loop()
+    task = asyncio.current_task()
+    assert task is not None
+    stop_reason: list[str] = []
+
+    def on_signal(signum: int) -> None:
+        stop_reason.append(signal.Signals(signum).name)
+        task.cancel()
+
+    for signum in (signal.SIGINT, signal.SIGTERM):
+        loop.add_signal_handler(signum, on_signal, signum)
+    engine = Engine(
+        procedure=campaign.procedure,
+        station=campaign.station,
+        station_info=station_info(campaign.station),
+        plan=plan,
+        devices=device_set.devices,
+        campaign_dir=campaign.dir,
+        journal=journal,
+        view=view,
+        procedure_sha256=campaign.procedure_sha256,
+        station_sha256=campaign.station_sha256,
+        software_version=software_version(),
+        retries_counter=device_set.retries,
+    )
+    try:
+        await device_set.connect()
+        if on_started is not None:
+            await on_started()
+        result = await engine.run()
+    except CampaignStopped as exc:
+        print(f"fogcal: stopped: {exc}. Resume with: fogcal resume {campaign.dir}", file=sys.stderr)
+        log.warning("stopped: %s", exc)
+        return EXIT_RESUMABLE
+    except asyncio.CancelledError:
+        why = stop_reason[0] if stop_reason else "cancelled"
+        print(f"fogcal: stopped by {why}. Resume with: fogcal resume {campaign.dir}", file=sys.stderr)
+        log.warning("stopped by %s", why)
+        return EXIT_RESUMABLE
+    finally:
+        for signum in (signal.SIGINT, signal.SIGTERM):
+            loop.remove_signal_handler(signum)
+        await device_set.close()
+        view.close()
+    if result.failures:
+        for failure in result.failures:
+            print(f"fogcal: quality check failed: {failure}", file=sys.stderr)
+        return EXIT_QUALITY
+    print(f"fogcal: campaign complete: {result.calibration_path}")
+    return EXIT_OK
+
+
+def prepare_new_campaign(
+    out_dir: Path, procedure_path: Path, station_text: str, station_path: Path
+) -> Campaign:
+    procedure_text = read_text(procedure_path)
+    procedure = load_procedure_text(procedure_text, str(procedure_path))
+    station = load_station(station_path)
+    check_against_station(procedure, station)
+    ensure_new_campaign_dir(out_dir)
+    return Campaign(out_dir, procedure_text, station_text, procedure, station)
+
+
+def run_campaign(*, station_path: Path, procedure: str, out_dir: Path) -> int:
+    procedure_path = resolve_procedure_path(procedure)
+    campaign = prepare_new_campaign(out_dir, procedure_path, read_text(station_path), station_path)
+    write_campaign_inputs(campaign)
+    setup_logging(out_dir)
+    clock = RealClock(speed=campaign.station.clock_speed)
+    journal = Journal.create(
+        out_dir,
+        {
+            "procedure_sha256": campaign.procedure_sha256,
+            "station_sha256": campaign.station_sha256,
+            "procedure_name": campaign.procedure.name,
+            "dry_run": False,
+            "software_version": software_version(),
+            "created_ns": clock.now_ns(),
+        },
+    )
+
+    async def main() -> int:
+        return await run_engine(campaign, journal, build_devices(campaign.station, clock))
+
+    try:
+        return asyncio.run(main())
+    finally:
+        journal.close()
+
+
+def resume_campaign(campaign_dir: Path, *, remeasure: int | None = None) -> int:
+    campaign = load_campaign_dir(campaign_dir)
+    journal = Journal.open(campaign_dir)
+    try:
+        journal.check_hashes(campaign.procedure_sha256, campaign.station_sha256)
+        if journal.is_done("model") and remeasure is None:
+            print(f"fogcal: {campaign_dir}: campaign already complete; nothing to do")
+            return EXIT_OK
+        if remeasure is not None:
+            fit_ids = [s.point for s in build_plan(campaign.procedure) if s.kind == "fit"]
+            if remeasure not in fit_ids:
+                raise UsageError(f"--remeasure {remeasure}: the campaign has points 0..{len(fit_ids) - 1}")
+            journal.supersede_point(remeasure, dependent_steps=["model"])
+        setup_logging(campaign_dir)
+        meta = journal.meta()
+        if meta.get("dry_run"):
+            from orchestrator.simlab import resume_dry_run
+
+            return resume_dry_run(campaign, journal)
+        speed = campaign.station.clock_speed
+        clock = RealClock(offset_ns=max(0, journal.last_time_ns() - RealClock().now_ns()), speed=speed)
+
+        async def main() -> int:
+            return await run_engine(campaign, journal, build_devices(campaign.station, clock))
+
+        return asyncio.run(main())
+    finally:
+        journal.close()
+
+
+def show_status(campaign_dir: Path) -> int:
+    campaign = load_campaign_dir(campaign_dir)
+    journal = Journal.open(campaign_dir)
+    try:
+        plan = build_plan(campaign.procedure)
+        done = set(journal.done_steps())
+        remaining = [s for s in plan if s.id not in done]
+        print(
+            f"campaign {campaign_dir}: procedure {campaign.procedure.name}, station {campaign.station.name}"
+        )
+        print(f"steps done: {len(plan) - len(remaining)} of {len(plan)}")
+        if remaining:
+            print(f"next step: {remaining[0].id} ({remaining[0].kind})")
+        else:
+            print("complete")
+        for index, point in journal.points():
+            verdict = "pass" if (point.get("quality") or {}).get("pass", True) else "FAIL"
+            print(f"point {index}: {point.get('imu_temperature_c', float('nan')):.2f} °C, quality {verdict}")
+        for event in journal.events()[-5:]:
+            print(f"event: {event}")
+    finally:
+        journal.close()
+    return EXIT_OK
+
+
+def fit_campaign(campaign_dir: Path) -> int:
+    """Refit from ``DIR/data/*.mcap`` alone (plus the directory's procedure and station when present)."""
+    from orchestrator.refit import refit_directory
+
+    calibration = refit_directory(campaign_dir)
+    failures = quality_failures(calibration)
+    print(f"fogcal: wrote {campaign_dir / 'calibration.json'}")
+    for failure in failures:
+        print(f"fogcal: quality check failed: {failure}", file=sys.stderr)
+    return EXIT_QUALITY if failures else EXIT_OK
+
+
+def compensate_file(calibration_path: Path, input_path: Path, output_path: Path) -> int:
+    from orchestrator.refit import compensate_mcap
+
+    count = compensate_mcap(calibration_path, input_path, output_path)
+    print(f"fogcal: wrote {output_path} ({count} compensated samples)")
+    return EXIT_OK
+
+
+def export_calibration_file(calibration_path: Path, fmt: str, out_dir: Path) -> int:
+    from procedures.export import export_calibration
+
+    try:
+        calibration: Any = json.loads(read_text(calibration_path))
+    except json.JSONDecodeError as exc:
+        raise ConfigError(calibration_path, exc.lineno, "", f"not valid JSON: {exc.msg}") from None
+    if not isinstance(calibration, dict) or calibration.get("format") != "fogcal-calibration/1":
+        raise ConfigError(calibration_path, 1, "format", "must be 'fogcal-calibration/1'")
+    with contextlib.suppress(FileExistsError):
+        out_dir.mkdir(parents=True)
+    paths = export_calibration(calibration, fmt, out_dir)
+    for path in paths:
+        print(f"fogcal: wrote {path}")
+    return EXIT_OK
+
+
+__all__ = ["EXIT_BAD_INPUT", "Campaign", "DeviceSet", "build_devices", "run_engine"]

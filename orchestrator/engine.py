@@ -1,0 +1,891 @@
+"""The campaign engine: executes a plan's steps through the drivers, records, fits (DESIGN §3, §5, §10).
+
+One coroutine drives the campaign; periodic work (table and chamber polls, the table heartbeat) is
+registered on the clock so that a dry-run on the virtual clock is reproducible. Every step is journaled:
+``running`` before it starts, ``done`` only after its MCAP file is finished and fsynced, so a kill at any
+instant loses at most the step in progress, which a resume runs again from its start.
+
+Safety rules, in the order the engine applies them:
+
+- before every flip prompt the table is stopped, returned to angle 0 (a cabled IMU unwinds) and disabled;
+  it is enabled again only once the accelerometers confirm the pose;
+- every abort path (Ctrl-C, SIGTERM, a device fault, an exception) stops the table under control, puts the
+  chamber in the station's safe state, closes or sets aside the open file and leaves the journal consistent;
+- a soak that does not converge, or a segment that keeps losing frames, pauses the campaign: never a silent
+  continuation with bad data.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import contextlib
+import json
+import logging
+import math
+import os
+from collections import deque
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from drivers.chamber import Chamber, ChamberState
+from drivers.clock import NS_PER_S, Clock, Timer
+from drivers.imu import ImuBlock, ImuSource
+from drivers.operator import Operator, OperatorError, OperatorResponse, PoseRequest
+from drivers.station import Station
+from drivers.table import RateTable, TableState
+from orchestrator.journal import Journal
+from orchestrator.mcapio import read_campaign_segments
+from orchestrator.recorder import INCOMPLETE_DIR, RecorderError, SegmentWriter, move_aside, segment_path
+from orchestrator.soak import SoakCriteria, SoakMonitor, SoakState
+from orchestrator.view import View
+from procedures.calibration import assemble_calibration, dumps_calibration
+from procedures.earth import pose_from_up
+from procedures.fit import fit_point
+from procedures.plan import Step
+from procedures.schema import Procedure
+from procedures.segment import Segment, SegmentRecord, StationInfo
+from procedures.settings import assembler_kwargs, fit_options
+
+log = logging.getLogger("fogcal.engine")
+
+DATA_DIR = "data"
+POSE_CHECK_S = 2.0
+MAX_POSE_ATTEMPTS = 5
+AT_RATE_TIMEOUT_S = 120.0
+MOVE_TIMEOUT_S = 300.0
+STOP_TIMEOUT_S = 120.0
+CHAMBER_POLL_DURING_SEGMENTS_S = 10.0
+
+
+class CampaignStopped(Exception):
+    """The campaign stopped in a resumable state (exit code 3); the message says why, on one line."""
+
+
+class DeviceFault(CampaignStopped):
+    """A device reported a fault (chamber alarm, table fault or e-stop) or stopped answering."""
+
+
+@dataclass
+class EngineResult:
+    completed: bool
+    quality_pass: bool
+    failures: list[str] = field(default_factory=list)
+    calibration_path: Path | None = None
+
+
+@dataclass
+class Devices:
+    chamber: Chamber
+    table: RateTable
+    imu: ImuSource
+    operator: Operator
+    clock: Clock
+
+
+class _TraceBins:
+    """One-second averages of the IMU stream, for soak files and the soak criteria."""
+
+    def __init__(self) -> None:
+        self._second: int | None = None
+        self._sum_gyro = np.zeros(3)
+        self._sum_accel = np.zeros(3)
+        self._sum_temp = 0.0
+        self._n = 0
+
+    def add(self, block: ImuBlock) -> list[tuple[int, np.ndarray, np.ndarray, float, int]]:
+        """Add a block; return the seconds it completed as (t_ns, gyro, accel, temperature, n)."""
+        done: list[tuple[int, np.ndarray, np.ndarray, float, int]] = []
+        if len(block) == 0:
+            return done
+        seconds = block.t_ns // NS_PER_S
+        boundaries = np.flatnonzero(np.diff(seconds)) + 1
+        starts = np.concatenate(([0], boundaries))
+        ends = np.concatenate((boundaries, [len(block)]))
+        for lo, hi in zip(starts.tolist(), ends.tolist(), strict=True):
+            second = int(seconds[lo])
+            if self._second is not None and second != self._second and self._n:
+                done.append(self._emit())
+            self._second = second
+            self._sum_gyro += block.gyro_dps[lo:hi].sum(axis=0)
+            self._sum_accel += block.accel_g[lo:hi].sum(axis=0)
+            self._sum_temp += float(block.temperature_c[lo:hi].sum())
+            self._n += hi - lo
+        return done
+
+    def _emit(self) -> tuple[int, np.ndarray, np.ndarray, float, int]:
+        assert self._second is not None
+        n = self._n
+        out = (
+            self._second * NS_PER_S,
+            self._sum_gyro / n,
+            self._sum_accel / n,
+            self._sum_temp / n,
+            n,
+        )
+        self._sum_gyro = np.zeros(3)
+        self._sum_accel = np.zeros(3)
+        self._sum_temp = 0.0
+        self._n = 0
+        return out
+
+
+@dataclass
+class _Recording:
+    """The step being recorded: its file and what feeds it."""
+
+    step: Step
+    writer: SegmentWriter
+    start_ns: int
+    kind: str
+    full_rate: bool
+    traces: _TraceBins = field(default_factory=_TraceBins)
+    soak: SoakMonitor | None = None
+    frames0: int = 0
+    rejected0: int = 0
+    lost0: int = 0
+    retries0: int = 0
+
+
+class Engine:
+    """Runs (or resumes) one campaign in ``campaign_dir`` with the given devices."""
+
+    def __init__(
+        self,
+        *,
+        procedure: Procedure,
+        station: Station,
+        station_info: StationInfo,
+        plan: Sequence[Step],
+        devices: Devices,
+        campaign_dir: Path,
+        journal: Journal,
+        view: View,
+        procedure_sha256: str,
+        station_sha256: str,
+        software_version: str,
+        retries_counter: Callable[[], int] = lambda: 0,
+        record_raw: bool = True,
+    ) -> None:
+        self.procedure = procedure
+        self.station = station
+        self.station_info = station_info
+        self.plan = list(plan)
+        self.devices = devices
+        self.clock = devices.clock
+        self.dir = campaign_dir
+        self.data_dir = campaign_dir / DATA_DIR
+        self.journal = journal
+        self.view = view
+        self.procedure_sha256 = procedure_sha256
+        self.station_sha256 = station_sha256
+        self.software_version = software_version
+        self._retries_counter = retries_counter
+        self._record_raw = record_raw
+        self._recording: _Recording | None = None
+        self._recent: deque[ImuBlock] = deque(maxlen=64)
+        self._segments: dict[str, Segment] = {}
+        self._fault: str | None = None
+        self._pose: str | None = None
+        self._pose_verified = False
+        self._table_timer: Timer | None = None
+        self._chamber_timer: Timer | None = None
+        self._last_chamber: ChamberState | None = None
+        self._last_table: TableState | None = None
+        self._needs_resoak = False
+        self._station_meta = {
+            "latitude_deg": repr(station_info.latitude_deg),
+            "height_m": repr(station_info.height_m),
+            "gravity_mps2": repr(station_info.gravity_mps2),
+            "imu_model": station.imu.model,
+            "imu_serial": station.imu.serial_number,
+            "rate_hz": repr(float(station.imu.rate_hz)),
+            "frame_layout": station.imu.frame_layout,
+        }
+        self._procedure_meta = {"name": procedure.name, "sha256": procedure_sha256}
+        devices.imu.add_listener(self._on_imu_block)
+        devices.imu.add_raw_listener(self._on_imu_raw)
+
+    # -- the IMU stream ---------------------------------------------------------------------------
+
+    def _on_imu_block(self, block: ImuBlock) -> None:
+        self._recent.append(block)
+        rec = self._recording
+        if rec is None:
+            return
+        if rec.full_rate:
+            rec.writer.write_imu(block)
+        for t_ns, gyro, accel, temp_c, n in rec.traces.add(block):
+            rec.writer.write_trace(t_ns, gyro, accel, temp_c, n)
+            if rec.soak is not None:
+                rec.soak.add_imu_temperature(t_ns, temp_c)
+
+    def _on_imu_raw(self, data: bytes) -> None:
+        rec = self._recording
+        if rec is not None and rec.full_rate and self._record_raw:
+            rec.writer.write_raw(self.clock.now_ns(), data)
+
+    # -- periodic polls -----------------------------------------------------------------------------
+
+    async def _poll_table(self) -> None:
+        try:
+            state = await self.devices.table.read_state()
+        except Exception as exc:
+            self._fault = f"rate table stopped answering: {exc}"
+            return
+        self._last_table = state
+        rec = self._recording
+        if rec is not None:
+            rec.writer.write_table_state(
+                state.t_ns, state.angle_deg, state.rate_dps, state.status, state.fault
+            )
+        if state.estop or state.faulted:
+            self._fault = f"rate table fault {state.fault}{' (e-stop)' if state.estop else ''}"
+
+    async def _poll_chamber(self) -> None:
+        try:
+            state = await self.devices.chamber.read_state()
+        except Exception as exc:
+            self._fault = f"chamber stopped answering: {exc}"
+            return
+        self._last_chamber = state
+        rec = self._recording
+        if rec is not None:
+            rec.writer.write_chamber_state(state.t_ns, state.air_c, state.setpoint_c, state.mode, state.alarm)
+            if rec.soak is not None:
+                rec.soak.add_chamber(state.t_ns, state.air_c, state.setpoint_c)
+        if state.alarm:
+            self._fault = f"chamber alarm {state.alarm}"
+        self.view.chamber(state, self._recent[-1].temperature_c[-1] if self._recent else None)
+
+    def _start_table_polling(self) -> None:
+        if self._table_timer is None:
+            self._table_timer = self.clock.every(
+                self.station.table.poll_period_s, self._poll_table, name="table"
+            )
+
+    def _stop_table_polling(self) -> None:
+        if self._table_timer is not None:
+            self._table_timer.cancel()
+            self._table_timer = None
+
+    async def _wait(self, seconds: float) -> None:
+        """Sleep on the campaign clock, then surface any fault the polls saw."""
+        await self.clock.sleep(seconds)
+        self._raise_on_fault()
+
+    def _raise_on_fault(self) -> None:
+        if self._fault is not None:
+            fault, self._fault = self._fault, None
+            raise DeviceFault(fault)
+
+    # -- recording ----------------------------------------------------------------------------------
+
+    def _begin(
+        self, step: Step, kind: str, *, full_rate: bool, soak: SoakMonitor | None = None
+    ) -> _Recording:
+        attempts = self.journal.mark_running(step.id, self.clock.now_ns())
+        name = step.id if attempts <= 1 else f"{step.id}/attempt{attempts}"
+        path = segment_path(self.data_dir, name)
+        writer = SegmentWriter(path, station_meta=self._station_meta, procedure_meta=self._procedure_meta)
+        counters = self.devices.imu.counters
+        rec = _Recording(
+            step=step,
+            writer=writer,
+            start_ns=self.clock.now_ns(),
+            kind=kind,
+            full_rate=full_rate,
+            soak=soak,
+            frames0=counters.frames,
+            rejected0=counters.rejected,
+            lost0=counters.lost,
+            retries0=self._retries_counter(),
+        )
+        self._recording = rec
+        self.view.step(step, self._plan_position(step))
+        return rec
+
+    def _plan_position(self, step: Step) -> tuple[int, int]:
+        ids = [s.id for s in self.plan]
+        return ids.index(step.id) + 1, len(ids)
+
+    def _record_for(self, rec: _Recording) -> SegmentRecord:
+        counters = self.devices.imu.counters
+        step = rec.step
+        return SegmentRecord(
+            segment_id=step.id,
+            point=step.point if step.point is not None else -1,
+            setpoint_c=float(step.setpoint_c) if step.setpoint_c is not None else math.nan,
+            pose=step.pose or (self._pose or ""),
+            kind=rec.kind,
+            commanded_rate_dps=float(step.commanded_rate_dps or 0.0),
+            azimuth_deg=step.azimuth_deg,
+            start_ns=rec.start_ns,
+            end_ns=self.clock.now_ns(),
+            frames=counters.frames - rec.frames0,
+            rejected=counters.rejected - rec.rejected0,
+            lost=counters.lost - rec.lost0,
+            retries=self._retries_counter() - rec.retries0,
+        )
+
+    def _end(self, rec: _Recording) -> tuple[SegmentRecord, Path]:
+        record = self._record_for(rec)
+        rec.writer.write_segment(record)
+        self._recording = None
+        path = rec.writer.finish()
+        if rec.full_rate:
+            self._segments[record.segment_id] = rec.writer.collected_segment()
+        return record, path
+
+    def _abandon_recording(self) -> None:
+        rec, self._recording = self._recording, None
+        if rec is not None:
+            try:
+                moved = rec.writer.abandon()
+                if moved is not None:
+                    log.info("partial file of %s moved to %s", rec.step.id, moved)
+            except RecorderError as exc:
+                log.error("%s", exc)
+
+    def _loss_fraction(self, record: SegmentRecord) -> float:
+        expected = record.frames + record.lost + record.rejected
+        return 0.0 if expected == 0 else (record.lost + record.rejected) / expected
+
+    # -- the campaign --------------------------------------------------------------------------------
+
+    async def run(self) -> EngineResult:
+        """Execute every step not yet done; on any abort leave the hardware safe and re-raise."""
+        try:
+            await self._prepare()
+            for step in self.plan:
+                if self.journal.is_done(step.id):
+                    self._note_done(step)
+                    continue
+                await self._execute(step)
+                self.journal.advance_clock(self.clock.now_ns())
+            return self._finish()
+        except BaseException as exc:
+            await self._safe_stop(exc)
+            raise
+        finally:
+            self._stop_table_polling()
+            if self._chamber_timer is not None:
+                self._chamber_timer.cancel()
+
+    def _note_done(self, step: Step) -> None:
+        if step.pose is not None and step.kind in {"pose", "rate", "static", "noise"}:
+            self._pose = step.pose
+            self._pose_verified = False
+        if step.kind == "soak":
+            # The soak of a point that is being resumed is redone: the chamber went to its safe state.
+            self._needs_resoak = True
+        if step.kind == "fit":
+            self._needs_resoak = False
+
+    async def _prepare(self) -> None:
+        """Bring the hardware to a known state: table stopped and disabled, devices answering."""
+        d = self.devices
+        self.journal.log_event(self.clock.now_ns(), "info", {"message": "campaign started or resumed"})
+        await self._poll_chamber()
+        self._raise_on_fault()
+        state = await d.table.read_state()
+        if state.faulted or state.estop:
+            raise DeviceFault(f"rate table reports fault {state.fault}; clear it before starting")
+        if state.moving:
+            await d.table.stop()
+            await d.table.wait_at_rest(STOP_TIMEOUT_S)
+        self._chamber_timer = self.clock.every(
+            min(self.station.chamber.poll_period_s, CHAMBER_POLL_DURING_SEGMENTS_S),
+            self._poll_chamber,
+            name="chamber",
+        )
+
+    async def _execute(self, step: Step) -> None:
+        if (
+            self._needs_resoak
+            and step.kind not in {"soak", "fit", "model", "warmup"}
+            and step.point is not None
+        ):
+            await self._soak(step, resumed=True)
+        self._needs_resoak = False
+        if step.kind == "warmup":
+            await self._warmup(step)
+        elif step.kind == "soak":
+            await self._soak(step, resumed=False)
+        elif step.kind == "pose":
+            await self._pose_step(step)
+        elif step.kind == "rate":
+            await self._ensure_pose(step)
+            await self._measure(step, self._rate_segment)
+        elif step.kind in {"static", "noise"}:
+            await self._ensure_pose(step)
+            await self._measure(step, self._static_segment)
+        elif step.kind == "fit":
+            await self._fit(step)
+        elif step.kind == "model":
+            self._model(step)
+        else:
+            raise ValueError(f"unknown step kind {step.kind!r}")
+
+    # -- warm-up and soak ----------------------------------------------------------------------------
+
+    async def _warmup(self, step: Step) -> None:
+        rec = self._begin(step, "soak", full_rate=False)
+        remaining = self.procedure.imu_warmup_min * 60.0
+        while remaining > 0:
+            chunk = min(remaining, 60.0)
+            await self._wait(chunk)
+            remaining -= chunk
+            self.view.status(f"IMU warm-up: {remaining / 60:.1f} min left")
+        self._end(rec)
+        self.journal.mark_done(step.id, self.clock.now_ns(), None)
+
+    def _soak_criteria(self, *, restabilise: bool) -> SoakCriteria:
+        p = self.procedure
+        if restabilise:
+            r = p.restabilise
+            return SoakCriteria(
+                None, r.slope_c_per_min, r.window_min * 60, r.min_min * 60, r.timeout_h * 3600
+            )
+        s = p.soak
+        return SoakCriteria(
+            s.air_tolerance_c,
+            s.slope_c_per_min,
+            s.window_min * 60,
+            s.min_after_setpoint_min * 60,
+            s.timeout_h * 3600,
+        )
+
+    async def _soak(self, step: Step, *, resumed: bool) -> None:
+        assert step.setpoint_c is not None and step.point is not None
+        soak_step = (
+            step
+            if step.kind == "soak"
+            else next(s for s in self.plan if s.kind == "soak" and s.point == step.point)
+        )
+        target_c = float(soak_step.setpoint_c or 0.0)
+        chamber = self.devices.chamber
+        await self._ensure_table_safe()
+        monitor = SoakMonitor(
+            self._soak_criteria(restabilise=False), self.clock.now_ns(), floor_from_air=True
+        )
+        if resumed:
+            rec = self._begin_resoak(soak_step, monitor)
+        else:
+            rec = self._begin(soak_step, "soak", full_rate=False, soak=monitor)
+        await chamber.set_mode("auto")
+        # Ramp: the engine steps the set point, since not every controller has a ramp register.
+        state = await chamber.read_state()
+        current_c = state.setpoint_c if math.isfinite(state.setpoint_c) else state.air_c
+        step_c = self.procedure.ramp_c_per_min * self.procedure.ramp_step_s / 60.0
+        while abs(target_c - current_c) > 1e-9:
+            current_c = (
+                target_c
+                if abs(target_c - current_c) <= step_c
+                else current_c + math.copysign(step_c, target_c - current_c)
+            )
+            await chamber.set_setpoint(current_c)
+            self.view.status(f"ramping chamber to {target_c:g} °C: set point {current_c:.2f} °C")
+            await self._wait(self.procedure.ramp_step_s)
+        monitor = SoakMonitor(
+            self._soak_criteria(restabilise=False), self.clock.now_ns(), floor_from_air=True
+        )
+        rec.soak = monitor
+        self.journal.log_event(
+            self.clock.now_ns(), "soak", {"point": step.point, "setpoint_c": target_c, "phase": "start"}
+        )
+        await self._wait_stable(monitor, f"soak at {target_c:g} °C")
+        self.journal.log_event(
+            self.clock.now_ns(), "soak", {"point": step.point, "setpoint_c": target_c, "phase": "stable"}
+        )
+        self._end(rec)
+        if not resumed:
+            self.journal.mark_done(soak_step.id, self.clock.now_ns(), None)
+
+    def _begin_resoak(self, soak_step: Step, monitor: SoakMonitor) -> _Recording:
+        path = segment_path(self.data_dir, f"{soak_step.id}/resumed{self.clock.now_ns()}")
+        writer = SegmentWriter(path, station_meta=self._station_meta, procedure_meta=self._procedure_meta)
+        rec = _Recording(soak_step, writer, self.clock.now_ns(), "soak", False, soak=monitor)
+        self._recording = rec
+        self.view.step(soak_step, self._plan_position(soak_step))
+        return rec
+
+    async def _wait_stable(self, monitor: SoakMonitor, what: str) -> None:
+        poll_s = min(self.station.chamber.poll_period_s, 10.0)
+        while True:
+            await self._wait(poll_s)
+            status = monitor.status()
+            self.view.soak(what, status)
+            if status.state is SoakState.STABLE:
+                return
+            if status.state is SoakState.TIMED_OUT:
+                self.journal.log_event(
+                    self.clock.now_ns(), "pause", {"reason": f"{what} timed out", "status": status.describe()}
+                )
+                await self._notify(f"fogcal: {what} timed out ({status.describe()})")
+                raise CampaignStopped(f"{what} did not converge within its timeout: {status.describe()}")
+
+    # -- poses ---------------------------------------------------------------------------------------
+
+    async def _ensure_table_safe(self) -> None:
+        """Table at rest at angle 0 and disabled (before a flip, a soak, or a pause)."""
+        table = self.devices.table
+        state = await table.read_state()
+        if state.moving:
+            await table.stop(self.procedure.accel_dps2)
+            state = await table.wait_at_rest(STOP_TIMEOUT_S)
+        if abs(state.angle_deg) > 0.01 and state.enabled:
+            await self._move_to(0.0)
+        state = await table.read_state()
+        if state.enabled:
+            await table.disable()
+
+    async def _move_to(self, angle_deg: float) -> TableState:
+        table = self.devices.table
+        await table.move_to(angle_deg, min(self.procedure.rates_dps), self.procedure.accel_dps2)
+        elapsed = 0.0
+        while True:
+            await self._wait(self.station.table.poll_period_s)
+            elapsed += self.station.table.poll_period_s
+            state = await table.read_state()
+            if state.in_position and not state.moving:
+                return state
+            if elapsed > MOVE_TIMEOUT_S:
+                raise DeviceFault(f"rate table did not reach {angle_deg:g}° within {MOVE_TIMEOUT_S:g} s")
+
+    def _detected_pose(self) -> str | None:
+        blocks = list(self._recent)
+        if not blocks:
+            return None
+        accel = np.concatenate([b.accel_g for b in blocks])
+        n = max(1, round(POSE_CHECK_S * self.devices.imu.rate_hz))
+        mean = accel[-n:].mean(axis=0)
+        norm = float(np.linalg.norm(mean))
+        if not math.isfinite(norm) or norm < 0.5:
+            return None
+        return pose_from_up(mean / norm)
+
+    async def _read_pose(self) -> str | None:
+        self._recent.clear()
+        await self._wait(POSE_CHECK_S + 0.5)
+        return self._detected_pose()
+
+    async def _notify(self, message: str) -> None:
+        argv = self.station.operator.notify
+        if not argv:
+            return
+        command = [arg.replace("{message}", message) for arg in argv]
+        try:
+            process = await asyncio.create_subprocess_exec(
+                *command,
+                stdin=asyncio.subprocess.DEVNULL,
+                stdout=asyncio.subprocess.DEVNULL,
+                stderr=asyncio.subprocess.DEVNULL,
+            )
+            await asyncio.wait_for(process.wait(), 30.0)
+        except (OSError, TimeoutError) as exc:
+            log.warning("notification command failed: %s", exc)
+
+    async def _request_pose(self, step: Step, rec: _Recording, *, reason: str) -> None:
+        """Prompt until the accelerometers confirm ``step.pose``; the table is safe during this."""
+        assert step.pose is not None and step.point is not None
+        operator = self.devices.operator
+        for attempt in range(1, MAX_POSE_ATTEMPTS + 1):
+            prompt_id = f"{step.id}#{attempt}"
+            request = PoseRequest(
+                prompt_id, step.pose, step.point, float(step.setpoint_c or 0.0), self._pose, attempt, reason
+            )
+            now = self.clock.now_ns()
+            rec.writer.write_operator(now, prompt_id, step.pose, None, None, None)
+            self.journal.log_event(
+                now, "prompt", {"prompt_id": prompt_id, "pose": step.pose, "reason": reason}
+            )
+            await self._notify(
+                f"fogcal: put the fixture in {step.pose} (point {step.point}, {step.setpoint_c:g} °C)"
+            )
+            try:
+                response: OperatorResponse = await operator.request_pose(request)
+            except OperatorError as exc:
+                raise CampaignStopped(f"operator back-end failed: {exc}") from None
+            if response.response == "abort":
+                self.journal.log_event(
+                    self.clock.now_ns(), "response", {"prompt_id": prompt_id, "response": "abort"}
+                )
+                raise CampaignStopped(f"operator stopped the campaign at {step.id}: {response.detail}")
+            detected = await self._read_pose() if response.response == "done" else None
+            accepted = detected == step.pose
+            now = self.clock.now_ns()
+            rec.writer.write_operator(now, prompt_id, step.pose, response.response, detected, accepted)
+            self.journal.log_event(
+                now,
+                "response",
+                {
+                    "prompt_id": prompt_id,
+                    "response": response.response,
+                    "pose_detected": detected,
+                    "accepted": accepted,
+                },
+            )
+            if accepted:
+                self._pose = step.pose
+                self._pose_verified = True
+                return
+            reason = (
+                f"the accelerometers say {detected or 'no clear pose'}, not {step.pose}: check the fixture"
+                if response.response == "done"
+                else f"the operator could not take the pose: {response.detail}"
+            )
+            self.view.message(f"pose check failed at {step.id}: {reason}")
+        raise CampaignStopped(
+            f"pose {step.pose} not confirmed after {MAX_POSE_ATTEMPTS} attempts at {step.id}"
+        )
+
+    async def _pose_step(self, step: Step) -> None:
+        rec = self._begin(step, "settle", full_rate=False)
+        await self._ensure_table_safe()
+        detected = await self._read_pose()
+        if step.flip or detected != step.pose:
+            await self._request_pose(
+                step, rec, reason="" if step.flip else f"the fixture reads {detected}, expected {step.pose}"
+            )
+            monitor = SoakMonitor(
+                self._soak_criteria(restabilise=True), self.clock.now_ns(), floor_from_air=False
+            )
+            rec.soak = monitor
+            await self._wait_stable(monitor, f"re-stabilisation after the flip to {step.pose}")
+        else:
+            self._pose = detected
+            self._pose_verified = True
+        await self.devices.table.enable()
+        self._end(rec)
+        self.journal.mark_done(step.id, self.clock.now_ns(), None)
+
+    async def _ensure_pose(self, step: Step) -> None:
+        """After a resume, the pose is confirmed by the operator and verified before measuring."""
+        if self._pose_verified and self._pose == step.pose:
+            return
+        verify = Step(
+            f"{step.id}/pose-check", "pose", point=step.point, setpoint_c=step.setpoint_c, pose=step.pose
+        )
+        path = segment_path(self.data_dir, f"{verify.id}{self.clock.now_ns()}")
+        writer = SegmentWriter(path, station_meta=self._station_meta, procedure_meta=self._procedure_meta)
+        rec = _Recording(verify, writer, self.clock.now_ns(), "settle", False)
+        self._recording = rec
+        await self._ensure_table_safe()
+        await self._request_pose(verify, rec, reason=f"resuming: confirm the fixture is in {step.pose}")
+        await self.devices.table.enable()
+        self._end(rec)
+
+    # -- measurement segments ------------------------------------------------------------------------
+
+    async def _measure(self, step: Step, body: Callable[[Step], Any]) -> None:
+        """Record one segment, re-measuring it while its frame loss exceeds the procedure's limit."""
+        limit = self.procedure.max_loss_fraction
+        for _ in range(self.procedure.max_attempts):
+            rec = self._begin(step, step.kind if step.kind != "noise" else "static", full_rate=True)
+            self._start_table_polling()
+            try:
+                await body(step)
+            finally:
+                self._stop_table_polling()
+            record, path = self._end(rec)
+            loss = self._loss_fraction(record)
+            if loss <= limit:
+                self.journal.mark_done(step.id, self.clock.now_ns(), path.name)
+                return
+            self._segments.pop(record.segment_id, None)
+            moved = move_aside(path, INCOMPLETE_DIR)
+            self.journal.log_event(
+                self.clock.now_ns(),
+                "fault",
+                {
+                    "step": step.id,
+                    "message": f"frame loss {loss:.2%} above {limit:.2%}; measuring again",
+                    "file": str(moved),
+                },
+            )
+            self.view.message(
+                f"{step.id}: frame loss {loss:.2%} above the limit {limit:.2%}; measuring again"
+            )
+        raise CampaignStopped(
+            f"{step.id}: frame loss stayed above {limit:.2%} in {self.procedure.max_attempts} attempts"
+        )
+
+    async def _rate_segment(self, step: Step) -> None:
+        assert step.commanded_rate_dps is not None
+        table = self.devices.table
+        rate = step.commanded_rate_dps
+        await table.set_rate(rate, self.procedure.accel_dps2)
+        poll_s = self.station.table.poll_period_s
+        waited = 0.0
+        while True:
+            await self._wait(poll_s)
+            waited += poll_s
+            state = self._last_table
+            if (
+                state is not None
+                and state.at_rate
+                and math.copysign(1.0, state.rate_dps) == math.copysign(1.0, rate)
+            ):
+                break
+            if waited > AT_RATE_TIMEOUT_S:
+                raise DeviceFault(f"rate table did not reach {rate:g} °/s within {AT_RATE_TIMEOUT_S:g} s")
+        settle_deg = max(self.procedure.settle.revolutions * 360.0, self.procedure.settle.min_s * abs(rate))
+        record_deg = self.procedure.revolutions * 360.0
+        assert self._last_table is not None
+        start_angle = self._last_table.angle_deg
+        # A little more than the configured turns: the fitter picks whole revolutions by angle.
+        margin_deg = 2.0 * abs(rate) * poll_s
+        target = settle_deg + record_deg + margin_deg
+        while True:
+            await self._wait(poll_s)
+            state = self._last_table
+            if state is not None and abs(state.angle_deg - start_angle) >= target:
+                return
+            self.view.progress(abs(state.angle_deg - start_angle) / target if state else 0.0)
+
+    async def _static_segment(self, step: Step) -> None:
+        table = self.devices.table
+        state = await table.read_state()
+        if not state.enabled:
+            await table.enable()
+        if state.moving and not state.in_position:
+            await table.stop(self.procedure.accel_dps2)
+            await table.wait_at_rest(STOP_TIMEOUT_S)
+        await self._move_to(float(step.azimuth_deg or 0.0))
+        hold = self.procedure.static_hold
+        duration = step.record_s if step.kind == "noise" else hold.duration_s
+        await self._wait(hold.settle_s)
+        remaining = duration
+        while remaining > 0:
+            chunk = min(remaining, 1.0)
+            await self._wait(chunk)
+            remaining -= chunk
+            self.view.progress(1.0 - remaining / duration)
+
+    # -- fitting -------------------------------------------------------------------------------------
+
+    def _point_segments(self, point: int) -> list[Segment]:
+        steps = [s for s in self.plan if s.point == point and s.kind in {"rate", "static"}]
+        missing = [s.id for s in steps if s.id not in self._segments]
+        if missing:
+            # Resumed: the earlier segments of this point come from their files.
+            _, _, segments = read_campaign_segments(self.data_dir)
+            for seg in segments:
+                self._segments.setdefault(seg.record.segment_id, seg)
+        return [self._segments[s.id] for s in steps if s.id in self._segments]
+
+    async def _fit(self, step: Step) -> None:
+        assert step.point is not None
+        self.journal.mark_running(step.id, self.clock.now_ns())
+        segments = self._point_segments(step.point)
+        result = fit_point(
+            segments,
+            self.station_info,
+            index=step.point,
+            setpoint_c=float(step.setpoint_c or 0.0),
+            validation=step.validation,
+            options=fit_options(self.procedure),
+        )
+        point = result.to_json()
+        path = segment_path(self.data_dir, step.id)
+        writer = SegmentWriter(path, station_meta=self._station_meta, procedure_meta=self._procedure_meta)
+        writer.write_fit_point(self.clock.now_ns(), point)
+        writer.finish()
+        self.journal.record_point(step.point, point)
+        self.journal.mark_done(step.id, self.clock.now_ns(), path.name)
+        self.view.point(point)
+        for seg_id in [s.id for s in self.plan if s.point == step.point]:
+            self._segments.pop(seg_id, None)
+
+    def _model(self, step: Step) -> None:
+        self.journal.mark_running(step.id, self.clock.now_ns())
+        calibration = self.build_calibration()
+        path = self.dir / "calibration.json"
+        write_atomic(path, dumps_calibration(calibration))
+        self.journal.mark_done(step.id, self.clock.now_ns(), path.name)
+
+    def build_calibration(self) -> dict[str, Any]:
+        points = [self.journal.point(s.point) for s in self.plan if s.kind == "fit" and s.point is not None]
+        start_ns, end_ns = self.journal.campaign_span()
+        return assemble_calibration(
+            [p for p in points if p is not None],
+            imu={"model": self.station.imu.model, "serial": self.station.imu.serial_number},
+            station={
+                "latitude_deg": self.station_info.latitude_deg,
+                "height_m": self.station_info.height_m,
+                "gravity_mps2": self.station_info.gravity_mps2,
+            },
+            procedure={"name": self.procedure.name, "sha256": self.procedure_sha256},
+            campaign={"start_ns": start_ns, "end_ns": max(end_ns, self.clock.now_ns())},
+            software_version=self.software_version,
+            noise=None,
+            **assembler_kwargs(self.procedure, self.station),
+        )
+
+    def _finish(self) -> EngineResult:
+        path = self.dir / "calibration.json"
+        calibration = json.loads(path.read_text(encoding="utf-8"))
+        failures = quality_failures(calibration)
+        return EngineResult(True, not failures, failures, path)
+
+    # -- aborts --------------------------------------------------------------------------------------
+
+    async def _safe_stop(self, exc: BaseException) -> None:
+        """Controlled stop of the table, chamber to its safe state, files closed, journal consistent."""
+        reason = str(exc) or type(exc).__name__
+        self._stop_table_polling()
+        if self._chamber_timer is not None:
+            self._chamber_timer.cancel()
+            self._chamber_timer = None
+        self._abandon_recording()
+        table = self.devices.table
+        with contextlib.suppress(Exception):
+            await asyncio.wait_for(table.stop(self.procedure.accel_dps2), 10.0)
+        with contextlib.suppress(Exception):
+            await asyncio.wait_for(table.wait_at_rest(STOP_TIMEOUT_S), STOP_TIMEOUT_S + 10.0)
+        with contextlib.suppress(Exception):
+            await asyncio.wait_for(table.disable(), 10.0)
+        safe = self.station.chamber.safe_state
+        chamber = self.devices.chamber
+        with contextlib.suppress(Exception):
+            if safe.setpoint_c is not None:
+                await asyncio.wait_for(chamber.set_setpoint(safe.setpoint_c), 10.0)
+            if safe.mode is not None:
+                await asyncio.wait_for(chamber.set_mode(safe.mode), 10.0)
+        kind = "interrupt" if isinstance(exc, asyncio.CancelledError | KeyboardInterrupt) else "fault"
+        with contextlib.suppress(Exception):
+            self.journal.log_event(self.clock.now_ns(), kind, {"message": reason})
+            self.journal.advance_clock(self.clock.now_ns())
+
+
+def quality_failures(calibration: dict[str, Any]) -> list[str]:
+    """Names of every failed quality check or acceptance limit in a calibration.json object."""
+    failures: list[str] = []
+    for point in calibration.get("points", []):
+        checks = (point.get("quality") or {}).get("checks") or {}
+        for name, check in checks.items():
+            if check.get("pass") is False:
+                failures.append(f"point {point.get('index')}: {name}")
+    model_quality = (calibration.get("temperature_model") or {}).get("quality") or {}
+    if model_quality.get("pass") is False:
+        failures.append("temperature model: validation error above its limit")
+    return failures
+
+
+def write_atomic(path: Path, text: str) -> None:
+    """Write ``text`` to ``path`` durably: temporary file, fsync, rename, fsync the directory."""
+    tmp = path.with_name(path.name + ".tmp")
+    with tmp.open("w", encoding="utf-8") as f:
+        f.write(text)
+        f.flush()
+        os.fsync(f.fileno())
+    os.replace(tmp, path)
+    fd = os.open(path.parent, os.O_RDONLY)
+    try:
+        os.fsync(fd)
+    finally:
+        os.close(fd)

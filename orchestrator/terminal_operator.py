@@ -1,0 +1,81 @@
+"""The terminal back-end of the Operator interface: a person flips the fixture when asked.
+
+Flips come hours apart, sometimes at night, so a prompt rings the terminal bell, runs the station's
+notification command, and draws the fixture with the face that must point up, so that nobody has to
+work out which axis is which from a label.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import sys
+from collections.abc import Callable
+from typing import TextIO
+
+from drivers.operator import OperatorResponse, PoseRequest
+
+_AXIS_WORDS = {"X": "X arrow", "Y": "Y arrow", "Z": "Z arrow"}
+
+
+def draw_pose(pose: str) -> str:
+    """An isometric sketch of the fixture with the face whose normal is ``pose`` on top."""
+    sign, axis = pose[0], pose[1]
+    up = f"{sign}{axis}"
+    pointing = "UP (away from the table)" if sign == "+" else "UP: the face OPPOSITE the arrow is down"
+    label = f" {up} ".center(13)
+    lines = [
+        "            ^  table axis (up)",
+        "            |",
+        "       +-------------+",
+        "      /" + label + "/|",
+        "     /  this face  / |",
+        "    /   on top    /  |",
+        "   +-------------+   |",
+        "   |             |   +",
+        "   |   fixture   |  /",
+        "   |             | /",
+        "   +-------------+/",
+        "  ===== rate table =====",
+        "",
+        f"  Put the fixture so that the IMU's {_AXIS_WORDS[axis]} points {'up' if sign == '+' else 'down'}:",
+        f"  body axis {up} along the table axis, {pointing}.",
+    ]
+    return "\n".join(lines)
+
+
+class TerminalOperator:
+    """Prompts on a terminal and waits for the person to confirm (Enter) or abort (``a``)."""
+
+    def __init__(
+        self,
+        *,
+        stream: TextIO | None = None,
+        read_line: Callable[[], str] | None = None,
+        operator_name: str = "",
+    ) -> None:
+        self._stream = stream or sys.stdout
+        self._read_line = read_line or sys.stdin.readline
+        self._operator_name = operator_name
+
+    async def request_pose(self, request: PoseRequest) -> OperatorResponse:
+        out = self._stream
+        who = f", {self._operator_name}" if self._operator_name else ""
+        out.write("\a\n" + "=" * 60 + "\n")
+        out.write(f"Fixture flip needed{who}: point {request.point} ({request.setpoint_c:g} °C)\n")
+        if request.reason:
+            out.write(f"!! {request.reason}\n")
+        if request.previous_pose:
+            out.write(f"The fixture is now in {request.previous_pose}. The table is stopped and disabled.\n")
+        out.write(draw_pose(request.pose) + "\n\n")
+        out.write("Open the chamber, flip the fixture, close the chamber, then press Enter ")
+        out.write("(type 'a' and Enter to stop the campaign; it can be resumed).\n> ")
+        out.flush()
+        line = await asyncio.get_running_loop().run_in_executor(None, self._read_line)
+        if line == "":
+            return OperatorResponse("abort", "end of input at the terminal")
+        if line.strip().lower() in {"a", "abort", "q", "quit"}:
+            return OperatorResponse("abort", "operator stopped the campaign")
+        return OperatorResponse("done", "confirmed at the terminal")
+
+    async def close(self) -> None:
+        return None
