@@ -84,6 +84,12 @@ def _cmd_simulate(args: argparse.Namespace) -> int:
     return simulate(truth_path=args.truth, seed=args.seed, speed=args.speed)
 
 
+def _cmd_check(args: argparse.Namespace) -> int:
+    from orchestrator.checks import check_files
+
+    return check_files(args.procedure, args.station)
+
+
 def _cmd_fit(args: argparse.Namespace) -> int:
     from orchestrator.commands import fit_campaign
 
@@ -163,6 +169,14 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--truth", type=_existing_file, help="simulator truth file (YAML)")
     p.add_argument("--seed", type=int, default=1, help="random seed (default: 1)")
     p.add_argument("--speed", type=float, default=1.0, help="simulated seconds per real second (default: 1)")
+
+    p = add("check", _cmd_check, "Validate a procedure (and a station) and show the plan, touching nothing.")
+    p.add_argument(
+        "--procedure",
+        default="full_temperature_tripartite",
+        help="procedure file or built-in name (default: full_temperature_tripartite)",
+    )
+    p.add_argument("--station", type=_existing_file, help="station file whose limits the procedure must fit")
 
     p = add("fit", _cmd_fit, "Refit a campaign from DIR/data/*.mcap and write DIR/calibration.json.")
     p.add_argument("dir", type=_existing_dir, help="campaign directory")

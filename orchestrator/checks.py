@@ -1,0 +1,39 @@
+"""``fogcal check``: validate a procedure (and a station) and show what the campaign would do.
+
+Everything a run checks at load, before any command is sent: both files, the station's limits against
+the whole procedure (rates, acceleration, chamber range and ramp, a cabled IMU's total angle), and the
+plan the engine would execute, with its expected lab time.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+from drivers.station import load_station
+from orchestrator.cli import EXIT_OK
+from orchestrator.commands import load_procedure_text, read_text, resolve_procedure_path
+from procedures.plan import angle_budgets, build_plan, estimated_duration_s
+from procedures.schema import check_against_station
+
+
+def check_files(procedure: str, station_path: Path | None) -> int:
+    procedure_path = resolve_procedure_path(procedure)
+    proc = load_procedure_text(read_text(procedure_path), str(procedure_path))
+    if station_path is not None:
+        station = load_station(station_path)
+        check_against_station(proc, station)
+        print(f"station {station.name}: ok ({station_path})")
+    plan = build_plan(proc)
+    points = [s for s in plan if s.kind == "soak"]
+    flips = sum(1 for s in plan if s.kind == "pose" and s.flip)
+    segments = sum(1 for s in plan if s.kind in {"rate", "static", "noise"})
+    print(f"procedure {proc.name}: ok ({procedure_path})")
+    print(
+        f"plan: {len(plan)} steps, {len(points)} points "
+        f"({', '.join(f'{s.setpoint_c:g} °C' for s in points)}), {segments} segments, {flips} flips"
+    )
+    for pose, budget in angle_budgets(proc).items():
+        print(f"  {pose}: largest |unwrapped table angle| {budget.max_abs_angle_deg:.0f}°")
+    hours = estimated_duration_s(plan) / 3600
+    print(f"expected lab time: {hours:.1f} h (soaks wait on their criteria, not on this estimate)")
+    return EXIT_OK
