@@ -84,6 +84,13 @@ def _cmd_simulate(args: argparse.Namespace) -> int:
     return simulate(truth_path=args.truth, seed=args.seed, speed=args.speed)
 
 
+def _cmd_report(args: argparse.Namespace) -> int:
+    from orchestrator.report import write_report
+
+    print(f"fogcal: wrote {write_report(args.dir)}")
+    return EXIT_OK
+
+
 def _cmd_check(args: argparse.Namespace) -> int:
     from orchestrator.checks import check_files
 
@@ -169,6 +176,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--truth", type=_existing_file, help="simulator truth file (YAML)")
     p.add_argument("--seed", type=int, default=1, help="random seed (default: 1)")
     p.add_argument("--speed", type=float, default=1.0, help="simulated seconds per real second (default: 1)")
+
+    p = add("report", _cmd_report, "Write DIR/report.html: the calibration report (self-contained HTML).")
+    p.add_argument("dir", type=_existing_dir, help="campaign directory")
 
     p = add("check", _cmd_check, "Validate a procedure (and a station) and show the plan, touching nothing.")
     p.add_argument(
