@@ -128,7 +128,7 @@ CHANNELS: tuple[ChannelSpec, ...] = (
             {
                 "segment_id": {"type": "string"},
                 "point": _INT,
-                "setpoint_c": _NUMBER,
+                "setpoint_c": _NULLABLE_NUMBER,
                 "pose": {"enum": ["+X", "+Y", "+Z", "-X", "-Y", "-Z"]},
                 "kind": {"enum": ["rate", "static", "soak", "settle"]},
                 "commanded_rate_dps": _NUMBER,
@@ -545,10 +545,10 @@ class SegmentWriter:
 
 
 def table_window(table: TableArrays, record: SegmentRecord) -> TableArrays:
-    """The table states with ``start_ns <= t_ns <= end_ns``, in time order."""
+    """The table states with ``start_ns < t_ns <= end_ns`` (see ``ImuArrays.window``), in time order."""
     order = np.argsort(table.t_ns, kind="stable")
     times = table.t_ns[order]
-    lo = int(np.searchsorted(times, record.start_ns, side="left"))
+    lo = int(np.searchsorted(times, record.start_ns, side="right"))
     hi = int(np.searchsorted(times, record.end_ns, side="right"))
     selected = order[lo:hi]
     return TableArrays(table.t_ns[selected], table.angle_deg[selected], table.rate_dps[selected])

@@ -6,6 +6,7 @@ refitted from its files gives exactly the numbers the engine computed during the
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass, field
 from typing import Any, Literal
 
@@ -63,10 +64,13 @@ class SegmentRecord:
     @classmethod
     def from_json(cls, obj: dict[str, Any]) -> SegmentRecord:
         azimuth = obj.get("azimuth_deg")
+        setpoint = obj["setpoint_c"]
         return cls(
             segment_id=str(obj["segment_id"]),
             point=int(obj["point"]),
-            setpoint_c=float(obj["setpoint_c"]),
+            # JSON null is a segment outside any point (the warm-up); math.nan is one object, so equal
+            # records still compare equal.
+            setpoint_c=math.nan if setpoint is None else float(setpoint),
             pose=str(obj["pose"]),
             kind=str(obj["kind"]),
             commanded_rate_dps=float(obj["commanded_rate_dps"]),
@@ -98,10 +102,12 @@ class ImuArrays:
         return int(self.t_ns.shape[0])
 
     def window(self, start_ns: int, end_ns: int) -> ImuArrays:
-        """The samples with ``start_ns <= t < end_ns`` (inclusive of ``end_ns`` when equal to a sample)."""
-        lo, hi = np.searchsorted(self.t_ns, [start_ns, end_ns], side="left")
-        if hi < len(self) and self.t_ns[hi] == end_ns:
-            hi += 1
+        """The samples with ``start_ns < t <= end_ns``.
+
+        Consecutive segments share their boundary (one ends when the next one's first command is sent),
+        and what was read at that instant belongs to the segment that ends there.
+        """
+        lo, hi = np.searchsorted(self.t_ns, [start_ns, end_ns], side="right")
         return ImuArrays(
             self.t_ns[lo:hi],
             self.seq[lo:hi],

@@ -36,8 +36,9 @@ def split_write(data_dir: Path, cuts: list[int], n: int = 600) -> None:
         for k in range(lo + (-lo) % 10, hi, 10):
             writer.write_table_state(EPOCH_NS + k * PERIOD_NS, 0.05 * k, 10.0, 1, 0)
         if file_index == len(bounds) - 2:
-            writer.write_segment(record("a", EPOCH_NS, EPOCH_NS + 299 * PERIOD_NS))
-            writer.write_segment(record("b", EPOCH_NS + 300 * PERIOD_NS, EPOCH_NS + 599 * PERIOD_NS))
+            # As the engine writes them: consecutive segments share their boundary instant.
+            writer.write_segment(record("a", EPOCH_NS - PERIOD_NS, EPOCH_NS + 299 * PERIOD_NS))
+            writer.write_segment(record("b", EPOCH_NS + 299 * PERIOD_NS, EPOCH_NS + 599 * PERIOD_NS))
         writer.finish()
 
 

@@ -61,7 +61,7 @@ def write_segment(data_dir: Path, segment_id: str, n: int, t0_ns: int = EPOCH_NS
         writer.write_imu_arrays(*(values[lo : lo + 37] for values in arrays.values()))
     for k in range(0, n, 20):
         writer.write_table_state(t0_ns + k * PERIOD_NS + 1, 0.1 * k, 10.0 + 1e-9 * k, 3, 0)
-    writer.write_segment(record(segment_id, t0_ns, t0_ns + (n - 1) * PERIOD_NS, frames=n))
+    writer.write_segment(record(segment_id, t0_ns - PERIOD_NS, t0_ns + (n - 1) * PERIOD_NS, frames=n))
     writer.finish()
     return writer
 

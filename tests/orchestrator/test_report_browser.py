@@ -3,10 +3,8 @@ error, no failed load (the page must not need the network), and a screenshot tha
 
 from __future__ import annotations
 
-import os
 import shutil
 import subprocess
-import sys
 from pathlib import Path
 
 import numpy as np
@@ -69,17 +67,10 @@ def test_synthetic_campaign_report_in_chromium(tmp_path: Path) -> None:
 
 
 @pytest.mark.slow
-def test_quick_dry_run_report_in_chromium(tmp_path: Path) -> None:
+def test_quick_dry_run_report_in_chromium(quick_dry_run: Path, tmp_path: Path) -> None:
     directory = tmp_path / "dry-run"
-    fogcal = Path(sys.executable).with_name("fogcal")
-    run = subprocess.run(
-        [str(fogcal), "dry-run", "--procedure", "quick", "--out", str(directory)],
-        capture_output=True,
-        text=True,
-        timeout=900,
-        env={**os.environ, "NO_COLOR": "1"},
-    )
-    assert (directory / "calibration.json").is_file(), run.stderr[-2000:]
+    shutil.copytree(quick_dry_run, directory)
+    assert (directory / "calibration.json").is_file()
     report = write_report(directory)
     html = report.read_text(encoding="utf-8")
     assert "SIMULATION" in html and 'data-field="truth" data-value=' in html
