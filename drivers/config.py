@@ -34,7 +34,9 @@ class ConfigError(Exception):
 
     def one_line(self) -> str:
         where = self.file if self.line is None else f"{self.file}:{self.line}"
-        return f"{where}: {self.field}: {self.message}" if self.field else f"{where}: {self.message}"
+        text = f"{where}: {self.field}: {self.message}" if self.field else f"{where}: {self.message}"
+        # Keys and values come from the file: escape what a terminal would break or hide.
+        return "".join(c if c.isprintable() else repr(c)[1:-1] for c in text)
 
 
 class FieldValueError(ValueError):

@@ -163,3 +163,13 @@ def test_random_yamlish_text_raises_only_config_errors(text: str) -> None:
         validate_data(_Device, data, "dev.yaml", index)
     except ConfigError as error:
         assert "\n" not in str(error)
+
+
+def test_a_key_with_control_characters_still_gives_one_line(tmp_path: Path) -> None:
+    path = tmp_path / "odd.yaml"
+    path.write_text('low: 0\nhigh: 1\n"bad\\x85key\\nmore": 1\n', encoding="utf-8")
+    with pytest.raises(ConfigError) as caught:
+        load_model(_Limits, path)
+    text = str(caught.value)
+    assert len(text.splitlines()) == 1
+    assert "bad\\x85key\\nmore: unknown key" in text
