@@ -124,31 +124,24 @@ class RecordLayout(StrictModel):
 
     def dtype(self) -> np.dtype[Any]:
         """Structured dtype whose field names are the meanings."""
-        return _record_dtype(self)
+        return _record_plan(self).dtype
 
     def decode_records(self, records: U8) -> dict[str, NDArray[Any]]:
         """Decode an (N, length) uint8 array: physical gyro_dps, accel_g, temperature_c, status."""
+        plan = _record_plan(self)
         n = records.shape[0]
-        view = np.ascontiguousarray(records).reshape(-1).view(self.dtype())
+        view = np.ascontiguousarray(records).reshape(-1).view(plan.dtype)
         gyro = np.empty((n, 3))
         accel = np.empty((n, 3))
-        to_dps = math.degrees(1.0) if self.gyro_units == "rad_s" else 1.0
-        for axis, meaning in enumerate(GYRO_MEANINGS):
-            spec = self.field(meaning)
-            assert spec is not None
-            gyro[:, axis] = view[meaning].astype(np.float64) * (spec.scale * to_dps)
-        for axis, meaning in enumerate(ACCEL_MEANINGS):
-            spec = self.field(meaning)
-            assert spec is not None
-            accel[:, axis] = view[meaning].astype(np.float64) * spec.scale
-        temp_spec = self.field("temperature")
-        assert temp_spec is not None
-        temperature = view["temperature"].astype(np.float64) * temp_spec.scale
-        status_spec = self.field("status")
+        for axis, (meaning, scale) in enumerate(plan.gyro_scales):
+            np.multiply(view[meaning], scale, out=gyro[:, axis], dtype=np.float64)
+        for axis, (meaning, scale) in enumerate(plan.accel_scales):
+            np.multiply(view[meaning], scale, out=accel[:, axis], dtype=np.float64)
+        temperature = view["temperature"].astype(np.float64) * plan.temperature_scale
         status = (
             np.zeros(n, np.int64)
-            if status_spec is None
-            else np.round(view["status"].astype(np.float64) * status_spec.scale).astype(np.int64)
+            if plan.status_scale is None
+            else np.round(view["status"].astype(np.float64) * plan.status_scale).astype(np.int64)
         )
         out: dict[str, NDArray[Any]] = {
             "gyro_dps": gyro,
@@ -156,7 +149,7 @@ class RecordLayout(StrictModel):
             "temperature_c": temperature,
             "status": status,
         }
-        if self.field("sequence") is not None:
+        if plan.has_sequence:
             out["sequence"] = view["sequence"].astype(np.int64)
         return out
 
@@ -164,28 +157,81 @@ class RecordLayout(StrictModel):
         self, gyro_dps: F64, accel_g: F64, temperature_c: F64, status: NDArray[Any], sequence: I64 | None
     ) -> U8:
         """Inverse of :meth:`decode_records`: an (N, length) uint8 array, other bytes zero."""
+        plan = _record_plan(self)
         n = len(temperature_c)
-        records = np.zeros(n, self.dtype())
-        from_dps = math.radians(1.0) if self.gyro_units == "rad_s" else 1.0
-        values: dict[str, NDArray[Any]] = {"temperature": np.asarray(temperature_c, np.float64)}
+        records = np.zeros(n, plan.dtype)
+        gyro = np.asarray(gyro_dps, np.float64)
+        accel = np.asarray(accel_g, np.float64)
+        columns: dict[str, NDArray[Any]] = {"temperature": np.asarray(temperature_c, np.float64)}
         for axis, meaning in enumerate(GYRO_MEANINGS):
-            values[meaning] = np.asarray(gyro_dps, np.float64)[:, axis] * from_dps
+            columns[meaning] = gyro[:, axis] * plan.from_dps if plan.from_dps != 1.0 else gyro[:, axis]
         for axis, meaning in enumerate(ACCEL_MEANINGS):
-            values[meaning] = np.asarray(accel_g, np.float64)[:, axis]
-        if self.field("status") is not None:
-            values["status"] = np.asarray(status, np.float64)
-        for spec in self.fields:
-            if spec.meaning == "sequence":
+            columns[meaning] = accel[:, axis]
+        if plan.status_scale is not None:
+            columns["status"] = np.asarray(status, np.float64)
+        for meaning, scale, bounds in plan.encoders:
+            if meaning == "sequence":
                 assert sequence is not None
                 records["sequence"] = sequence
                 continue
-            scaled = values[spec.meaning] / spec.scale
-            if _is_integer_type(spec.type):
-                info = np.iinfo(_TYPE_CODES[spec.type])
-                records[spec.meaning] = np.clip(np.round(scaled), info.min, info.max)
+            scaled = columns[meaning] / scale
+            if bounds is not None:
+                records[meaning] = np.clip(np.round(scaled), bounds[0], bounds[1])
             else:
-                records[spec.meaning] = scaled
+                records[meaning] = scaled
         return records.view(np.uint8).reshape(n, self.length)
+
+
+@dataclass(frozen=True)
+class _RecordPlan:
+    """What decoding and encoding a record layout needs, worked out once per layout object."""
+
+    dtype: np.dtype[Any]
+    gyro_scales: tuple[tuple[str, float], ...]  # (meaning, raw → °/s)
+    accel_scales: tuple[tuple[str, float], ...]
+    temperature_scale: float
+    status_scale: float | None
+    has_sequence: bool
+    from_dps: float
+    encoders: tuple[tuple[str, float, tuple[int, int] | None], ...]  # (meaning, scale, integer bounds)
+
+
+# Keyed by id() with the layout kept alive in the value, so an id is never reused while cached: hashing
+# a pydantic model on every block would cost more than decoding the block.
+_PLANS: dict[int, tuple[RecordLayout, _RecordPlan]] = {}
+
+
+def _record_plan(layout: RecordLayout) -> _RecordPlan:
+    cached = _PLANS.get(id(layout))
+    if cached is not None and cached[0] is layout:
+        return cached[1]
+    to_dps = math.degrees(1.0) if layout.gyro_units == "rad_s" else 1.0
+
+    def scale_of(meaning: str) -> float:
+        spec = layout.field(meaning)
+        assert spec is not None
+        return spec.scale
+
+    status_spec = layout.field("status")
+    encoders: list[tuple[str, float, tuple[int, int] | None]] = []
+    for spec in layout.fields:
+        bounds = None
+        if _is_integer_type(spec.type):
+            info = np.iinfo(_TYPE_CODES[spec.type])
+            bounds = (int(info.min), int(info.max))
+        encoders.append((spec.meaning, spec.scale, bounds))
+    plan = _RecordPlan(
+        dtype=_record_dtype(layout),
+        gyro_scales=tuple((m, scale_of(m) * to_dps) for m in GYRO_MEANINGS),
+        accel_scales=tuple((m, scale_of(m)) for m in ACCEL_MEANINGS),
+        temperature_scale=scale_of("temperature"),
+        status_scale=None if status_spec is None else status_spec.scale,
+        has_sequence=layout.field("sequence") is not None,
+        from_dps=math.radians(1.0) if layout.gyro_units == "rad_s" else 1.0,
+        encoders=tuple(encoders),
+    )
+    _PLANS[id(layout)] = (layout, plan)
+    return plan
 
 
 class FrameLayout(RecordLayout):
@@ -238,7 +284,6 @@ class CanLayout(StrictModel):
         return 1 << self.tag_bits
 
 
-@cache
 def _record_dtype(layout: RecordLayout) -> np.dtype[Any]:
     codes = []
     for spec in layout.fields:
@@ -298,11 +343,29 @@ def _crc_position_tables(width: int, poly: int, init: int, length: int) -> tuple
     return positions, int(init_term[0])
 
 
+_CRC_ROWS_PER_GATHER = 4096
+
+
+@cache
+def _crc_flat_tables(width: int, poly: int, init: int, length: int) -> tuple[NDArray[Any], NDArray[Any], int]:
+    """The position tables as one flat array, each position's offset into it, and the init term."""
+    tables, init_term = _crc_position_tables(width, poly, init, length)
+    offset_type = np.uint16 if length * 256 <= 1 << 16 else np.intp
+    offsets = (np.arange(length, dtype=np.intp) * 256).astype(offset_type)
+    return np.ascontiguousarray(tables).reshape(-1), offsets[:, None], init_term
+
+
 def _crc(messages: U8, width: int, poly: int, init: int) -> NDArray[Any]:
-    tables, init_term = _crc_position_tables(width, poly, init, messages.shape[1])
-    crc = np.full(messages.shape[0], init_term, tables.dtype)
-    for j in range(messages.shape[1]):
-        crc ^= tables[j][messages[:, j]]
+    flat, offsets, init_term = _crc_flat_tables(width, poly, init, messages.shape[1])
+    rows = messages.shape[0]
+    crc = np.empty(rows, flat.dtype)
+    # One gather of every (position, byte) term and one XOR reduction across positions per batch of rows:
+    # a few numpy calls per block instead of two per byte position.
+    for start in range(0, rows, _CRC_ROWS_PER_GATHER):
+        batch = messages[start : start + _CRC_ROWS_PER_GATHER]
+        terms = flat[batch.T + offsets]
+        np.bitwise_xor.reduce(terms, axis=0, out=crc[start : start + batch.shape[0]])
+    crc ^= flat.dtype.type(init_term)
     return crc
 
 
@@ -573,6 +636,9 @@ class BlockDecoder:
         arr = np.frombuffer(buf, np.uint8)
         n = arr.size
         length = self.layout.length
+        clean = self._clean_run(arr)
+        if clean is not None:
+            return self._decoded(clean, frames=clean.shape[0], rejected=0, resyncs=0)
         candidates = self._find_headers(arr)
         complete = candidates[candidates + length <= n]
         windows = (
@@ -602,6 +668,28 @@ class BlockDecoder:
 
         resyncs = self._count_skips(accepted, length, tail_start)
         good = windows if accepted_rows.size == windows.shape[0] else windows[accepted_rows]
+        return self._decoded(good, frames=int(accepted.size), rejected=rejected, resyncs=resyncs)
+
+    def _clean_run(self, arr: U8) -> U8 | None:
+        """``arr`` as (N, length) frames if it is nothing but whole, good frames back to back, else None.
+
+        The common case (a healthy stream read up to a frame boundary) then skips the header search:
+        the general path would accept exactly these frames (earliest first, non-overlapping), count no
+        rejects (every other header look-alike lies inside an accepted frame) and keep no tail.
+        """
+        length = self.layout.length
+        if arr.size == 0 or arr.size % length:
+            return None
+        frames = arr.reshape(-1, length)
+        if not (frames[:, : self._header.size] == self._header).all():
+            return None
+        if not checksum_ok(self.layout, frames).all():
+            return None
+        self._tail = b""
+        self._skipping = False
+        return frames
+
+    def _decoded(self, good: U8, *, frames: int, rejected: int, resyncs: int) -> DecodedBlock:
         decoded = self.layout.decode_records(good)
         mask = self.layout.sequence_modulus - 1
         block = DecodedBlock(
@@ -610,11 +698,11 @@ class BlockDecoder:
             accel_g=decoded["accel_g"],
             temperature_c=decoded["temperature_c"],
             status=decoded["status"],
-            frames=int(accepted.size),
+            frames=frames,
             rejected=rejected,
             resyncs=resyncs,
         )
-        self.frames += block.frames
+        self.frames += frames
         self.rejected += rejected
         self.resyncs += resyncs
         return block

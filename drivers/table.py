@@ -16,6 +16,7 @@ time is as good as the best round trip seen and follows a drifting device clock.
 from __future__ import annotations
 
 import enum
+import functools
 import itertools
 import logging
 from collections.abc import Callable, Mapping
@@ -217,8 +218,14 @@ class TableMap:
 
     def decode_snapshot(self, registers: list[int]) -> dict[str, Any]:
         """Decoded snapshot fields from the registers of one read of the snapshot block."""
+        return {f.name: decode_field(f, registers[lo:hi]) for f, lo, hi in self._snapshot_slices}
+
+    @functools.cached_property
+    def _snapshot_slices(self) -> list[tuple[RegisterField, int, int]]:
+        """Each snapshot field with its register span within one read of the snapshot block (the map is
+        decoded at 10 Hz for a whole campaign)."""
         base = self.snapshot_address
-        return {f.name: decode_field(f, registers[f.address - base : f.end - base]) for f in self.snapshot}
+        return [(f, f.address - base, f.end - base) for f in self.snapshot]
 
     def canonical_status(self, device_status: int) -> int:
         """The device's status word translated bit by bit (by name) into :class:`TableStatus`."""

@@ -33,6 +33,8 @@ HOLDING_FUNCTIONS = (3, 6, 16)
 
 
 class _World(Protocol):
+    revision: int
+
     def chamber_state(self, t_ns: int) -> Any: ...
 
     def set_chamber_setpoint(self, t_ns: int, setpoint_c: float) -> None: ...
@@ -65,6 +67,8 @@ class ChamberServer:
         self._tcp: ModbusTcpServer | None = None
         self._rtu: ModbusSerialServer | None = None
         self._pump: _PtyPump | None = None
+        self._touched: dict[tuple[int, int], list[RegisterField]] = {}
+        self._latch: tuple[tuple[int, int], dict[str, float | int | str], dict[str, list[int]]] | None = None
 
     @property
     def faults(self) -> FaultPlan | None:
@@ -157,20 +161,33 @@ class ChamberServer:
             refused = await self.injector.gate(function_code)
             if refused is not None:
                 return refused
-        touched = [
-            f
-            for f in self.regmap.fields.values()
-            if f.table == "holding" and f.address < address + count and f.end > address
-        ]
+        touched = self._touched.get((address, count))
+        if touched is None:
+            touched = self._touched[(address, count)] = [
+                f
+                for f in self.regmap.fields.values()
+                if f.table == "holding" and f.address < address + count and f.end > address
+            ]
         t_ns = self.clock.now_ns()
         if set_values is None:
-            values = self._values(t_ns)
+            values, encoded = self._latched(t_ns)
             for field in touched:
                 if field.name in values:
                     offset = field.address - start_address
-                    registers[offset : offset + field.count] = encode_field(field, values[field.name])
+                    words = encoded.get(field.name)
+                    if words is None:
+                        words = encoded[field.name] = encode_field(field, values[field.name])
+                    registers[offset : offset + field.count] = words
             return None
         return self._write(t_ns, address, [int(v) for v in set_values], touched)
+
+    def _latched(self, t_ns: int) -> tuple[dict[str, float | int | str], dict[str, list[int]]]:
+        """The values at ``t_ns`` and their encodings so far, shared by the requests of one poll (a
+        profile's fields span several requests) until time moves or the world takes a command."""
+        key = (t_ns, self.world.revision)
+        if self._latch is None or self._latch[0] != key:
+            self._latch = (key, self._values(t_ns), {})
+        return self._latch[1], self._latch[2]
 
     def _values(self, t_ns: int) -> dict[str, float | int | str]:
         state = self.world.chamber_state(t_ns)

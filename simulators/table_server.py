@@ -76,6 +76,9 @@ class TableServer:
         holding = [f for f in self.map.regmap.fields.values() if f.table == "holding"]
         self._holding_fields = sorted(holding, key=lambda f: f.address)
         self._holding = [0] * max(f.end for f in holding)
+        inputs = [f for f in self.map.regmap.fields.values() if f.table == "input"]
+        self._input_fields = [(f, f.address, f.end) for f in inputs]
+        self._input_size = max(f.end for f in inputs)
         self._enabled = False
         self._mode = "IDLE"
         self._ack = 0
@@ -412,8 +415,8 @@ class TableServer:
             "max_rate_dps": self.max_rate_dps,
             "max_accel_dps2": self.max_accel_dps2,
         }
-        image = [0] * max(f.end for f in self.map.regmap.fields.values() if f.table == "input")
-        for f in self.map.regmap.fields.values():
-            if f.table == "input" and f.name in values:
-                image[f.address : f.end] = encode_field(f, values[f.name])
+        image = [0] * self._input_size
+        for f, start, end in self._input_fields:
+            if f.name in values:
+                image[start:end] = encode_field(f, values[f.name])
         return image

@@ -110,6 +110,8 @@ class World:
         self._poses: list[tuple[int, str]] = [(self.start_ns - 1, INITIAL_POSE)]
         self._alarms: list[tuple[int, int]] = [(self.start_ns - 1, 0)]
         self._horizon_ns = self.start_ns
+        # Counts commands: a state read at one (t_ns, revision) is the same however often it is asked.
+        self.revision = 0
 
         tilt_e, tilt_n = truth.table.tilt_arcsec
         tilt = _rotation((-tilt_n * ARCSEC_RAD, tilt_e * ARCSEC_RAD, 0.0))
@@ -163,6 +165,7 @@ class World:
                 f"{what} at t_ns={t_ns} is before the world's evaluated time {self._horizon_ns}; "
                 "commands must not go back in time"
             )
+        self.revision += 1
         return t_ns
 
     def _query_time(self, t_ns: int) -> int:
