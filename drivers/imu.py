@@ -313,6 +313,8 @@ class SerialImu(_StreamCore):
     async def start(self) -> None:
         # pyserial opens the port O_NONBLOCK and puts it in raw mode; timeout=0 keeps reads non-blocking.
         self._serial = serial.Serial(self.port_path, self.baudrate, timeout=0)
+        # Bytes that waited in the port before it was opened have no arrival time worth fitting.
+        self._serial.reset_input_buffer()
         asyncio.get_running_loop().add_reader(self._serial.fileno(), self._on_readable)
 
     async def stop(self) -> None:
