@@ -240,4 +240,8 @@ def _write_crash_log(args: argparse.Namespace, exc: BaseException) -> Path:
 
 
 if __name__ == "__main__":
-    raise SystemExit(main())
+    # Run as ``python -m orchestrator.cli``: dispatch through the imported module, whose exception
+    # classes are the ones the sub-commands raise.
+    from orchestrator.cli import main as _main
+
+    raise SystemExit(_main())

@@ -23,18 +23,18 @@ from drivers.chamber import ModbusChamber
 from drivers.clock import Clock, RealClock
 from drivers.config import ConfigError, parse_yaml
 from drivers.imu import CanImu, ImuSource, SerialImu
-from drivers.modbus import ModbusLink
+from drivers.modbus import ModbusError, ModbusLink
 from drivers.operator import CommandOperator, FixtureOperator, Operator
 from drivers.regmap import load_register_map
 from drivers.station import CanTransport, RtuTransport, Station, load_station
-from drivers.table import ModbusRateTable
+from drivers.table import ModbusRateTable, TableError
 from orchestrator.cli import EXIT_BAD_INPUT, EXIT_OK, EXIT_QUALITY, EXIT_RESUMABLE, UsageError
 from orchestrator.engine import CampaignStopped, Devices, Engine, quality_failures, write_atomic
-from orchestrator.journal import Journal
+from orchestrator.journal import Journal, JournalError
 from orchestrator.terminal_operator import TerminalOperator
 from orchestrator.view import make_view
 from procedures.earth import normal_gravity_mps2
-from procedures.plan import build_plan
+from procedures.plan import Step, build_plan
 from procedures.schema import Procedure, builtin_procedure_path, check_against_station, procedure_from_data
 from procedures.segment import StationInfo
 
@@ -268,6 +268,7 @@ async def run_engine(
     device_set: DeviceSet,
     *,
     on_started: Callable[[], Awaitable[None]] | None = None,
+    on_step: Callable[[Step], None] | None = None,
 ) -> int:
     """Connect, run the engine, close; map the outcome to an exit code."""
     plan = build_plan(campaign.procedure)
@@ -278,7 +279,12 @@ async def run_engine(
     stop_reason: list[str] = []
 
     def on_signal(signum: int) -> None:
-        stop_reason.append(signal.Signals(signum).name)
+        name = signal.Signals(signum).name
+        if stop_reason:
+            # A second Ctrl-C must not cut the safe stop short.
+            print(f"fogcal: {name}: already stopping; bringing the hardware to a safe state", file=sys.stderr)
+            return
+        stop_reason.append(name)
         task.cancel()
 
     for signum in (signal.SIGINT, signal.SIGTERM):
@@ -296,9 +302,13 @@ async def run_engine(
         station_sha256=campaign.station_sha256,
         software_version=software_version(),
         retries_counter=device_set.retries,
+        on_step=on_step,
     )
     try:
-        await device_set.connect()
+        try:
+            await device_set.connect()
+        except (ModbusError, TableError, OSError) as exc:
+            raise CampaignStopped(f"cannot reach the station's devices: {exc}") from exc
         if on_started is not None:
             await on_started()
         result = await engine.run()
@@ -322,6 +332,22 @@ async def run_engine(
         return EXIT_QUALITY
     print(f"fogcal: campaign complete: {result.calibration_path}")
     return EXIT_OK
+
+
+def write_campaign_report(campaign_dir: Path, code: int) -> int:
+    """After a completed campaign (exit 0 or 4), write its report; a failing report never changes the
+    campaign's exit code (the data and calibration.json are already on disk)."""
+    if code not in (EXIT_OK, EXIT_QUALITY):
+        return code
+    from orchestrator.report import write_report
+
+    try:
+        print(f"fogcal: report: {write_report(campaign_dir)}")
+    except Exception as exc:
+        log.exception("report failed")
+        retry = f"fogcal report {campaign_dir}"
+        print(f"fogcal: the report could not be written ({exc}); try '{retry}'", file=sys.stderr)
+    return code
 
 
 def prepare_new_campaign(
@@ -357,37 +383,61 @@ def run_campaign(*, station_path: Path, procedure: str, out_dir: Path) -> int:
         return await run_engine(campaign, journal, build_devices(campaign.station, clock))
 
     try:
-        return asyncio.run(main())
+        return write_campaign_report(out_dir, asyncio.run(main()))
     finally:
         journal.close()
 
 
-def resume_campaign(campaign_dir: Path, *, remeasure: int | None = None) -> int:
+def open_campaign_for_resume(
+    campaign_dir: Path, *, remeasure: int | None = None
+) -> tuple[Campaign, Journal] | None:
+    """Check a campaign directory for ``fogcal resume`` and open its journal; ``None`` (after saying so)
+    when the campaign is already complete and nothing is to be measured again. With ``remeasure`` the
+    point's steps go back to pending and its files to ``data/superseded/``."""
     campaign = load_campaign_dir(campaign_dir)
-    journal = Journal.open(campaign_dir)
+    try:
+        journal = Journal.open(campaign_dir)
+    except JournalError as exc:
+        raise UsageError(str(exc)) from None
     try:
         journal.check_hashes(campaign.procedure_sha256, campaign.station_sha256)
-        if journal.is_done("model") and remeasure is None:
-            print(f"fogcal: {campaign_dir}: campaign already complete; nothing to do")
-            return EXIT_OK
         if remeasure is not None:
             fit_ids = [s.point for s in build_plan(campaign.procedure) if s.kind == "fit"]
             if remeasure not in fit_ids:
                 raise UsageError(f"--remeasure {remeasure}: the campaign has points 0..{len(fit_ids) - 1}")
             journal.supersede_point(remeasure, dependent_steps=["model"])
-        setup_logging(campaign_dir)
-        meta = journal.meta()
-        if meta.get("dry_run"):
+        elif journal.is_done("model"):
+            print(f"fogcal: {campaign_dir}: campaign already complete; nothing to do")
+            journal.close()
+            return None
+    except JournalError as exc:
+        journal.close()
+        raise UsageError(str(exc)) from None
+    except BaseException:
+        journal.close()
+        raise
+    setup_logging(campaign_dir)
+    return campaign, journal
+
+
+def resume_campaign(campaign_dir: Path, *, remeasure: int | None = None) -> int:
+    """``fogcal resume DIR``: a dry-run restarts its simulated lab, a lab run reconnects to the station."""
+    opened = open_campaign_for_resume(campaign_dir, remeasure=remeasure)
+    if opened is None:
+        return EXIT_OK
+    campaign, journal = opened
+    try:
+        if journal.meta()["dry_run"]:
             from orchestrator.simlab import resume_dry_run
 
-            return resume_dry_run(campaign, journal)
+            return write_campaign_report(campaign_dir, resume_dry_run(campaign, journal))
         speed = campaign.station.clock_speed
         clock = RealClock(offset_ns=max(0, journal.last_time_ns() - RealClock().now_ns()), speed=speed)
 
         async def main() -> int:
             return await run_engine(campaign, journal, build_devices(campaign.station, clock))
 
-        return asyncio.run(main())
+        return write_campaign_report(campaign_dir, asyncio.run(main()))
     finally:
         journal.close()
 
@@ -409,7 +459,9 @@ def show_status(campaign_dir: Path) -> int:
             print("complete")
         for index, point in journal.points():
             verdict = "pass" if (point.get("quality") or {}).get("pass", True) else "FAIL"
-            print(f"point {index}: {point.get('imu_temperature_c', float('nan')):.2f} °C, quality {verdict}")
+            temp_c = point.get("imu_temperature_c")
+            temperature = "n/a" if temp_c is None else f"{temp_c:.2f} °C"
+            print(f"point {index}: {temperature}, quality {verdict}")
         for event in journal.events()[-5:]:
             print(f"event: {event}")
     finally:

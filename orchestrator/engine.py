@@ -25,7 +25,7 @@ import math
 import os
 from collections import deque
 from collections.abc import Callable, Sequence
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Any
 
@@ -34,12 +34,20 @@ import numpy as np
 from drivers.chamber import Chamber, ChamberState
 from drivers.clock import NS_PER_S, Clock, Timer
 from drivers.imu import ImuBlock, ImuSource
+from drivers.modbus import ModbusError
 from drivers.operator import Operator, OperatorError, OperatorResponse, PoseRequest
 from drivers.station import Station
-from drivers.table import RateTable, TableState
-from orchestrator.journal import Journal
+from drivers.table import RateTable, TableError, TableFault, TableState
+from orchestrator.journal import Journal, JournalError
 from orchestrator.mcapio import read_campaign_segments
-from orchestrator.recorder import INCOMPLETE_DIR, RecorderError, SegmentWriter, move_aside, segment_path
+from orchestrator.recorder import (
+    INCOMPLETE_DIR,
+    PART_SUFFIX,
+    RecorderError,
+    SegmentWriter,
+    move_aside,
+    segment_path,
+)
 from orchestrator.soak import SoakCriteria, SoakMonitor, SoakState
 from orchestrator.view import View
 from procedures.calibration import assemble_calibration, dumps_calibration
@@ -56,6 +64,7 @@ DATA_DIR = "data"
 POSE_CHECK_S = 2.0
 MAX_POSE_ATTEMPTS = 5
 AT_RATE_TIMEOUT_S = 120.0
+RATE_CHECK_S = 1.0
 MOVE_TIMEOUT_S = 300.0
 STOP_TIMEOUT_S = 120.0
 CHAMBER_POLL_DURING_SEGMENTS_S = 10.0
@@ -67,6 +76,10 @@ class CampaignStopped(Exception):
 
 class DeviceFault(CampaignStopped):
     """A device reported a fault (chamber alarm, table fault or e-stop) or stopped answering."""
+
+
+class RecordingFailed(CampaignStopped):
+    """A segment file or the journal could not be written (disk full, read-only, removed)."""
 
 
 @dataclass
@@ -148,6 +161,7 @@ class _Recording:
     rejected0: int = 0
     lost0: int = 0
     retries0: int = 0
+    failed: bool = False
 
 
 class Engine:
@@ -169,6 +183,7 @@ class Engine:
         software_version: str,
         retries_counter: Callable[[], int] = lambda: 0,
         record_raw: bool = True,
+        on_step: Callable[[Step], None] | None = None,
     ) -> None:
         self.procedure = procedure
         self.station = station
@@ -185,10 +200,11 @@ class Engine:
         self.software_version = software_version
         self._retries_counter = retries_counter
         self._record_raw = record_raw
+        self._on_step = on_step
         self._recording: _Recording | None = None
         self._recent: deque[ImuBlock] = deque(maxlen=64)
         self._segments: dict[str, Segment] = {}
-        self._fault: str | None = None
+        self._fault: CampaignStopped | None = None
         self._pose: str | None = None
         self._pose_verified = False
         self._table_timer: Timer | None = None
@@ -214,19 +230,32 @@ class Engine:
     def _on_imu_block(self, block: ImuBlock) -> None:
         self._recent.append(block)
         rec = self._recording
-        if rec is None:
+        if rec is None or rec.failed:
             return
-        if rec.full_rate:
-            rec.writer.write_imu(block)
-        for t_ns, gyro, accel, temp_c, n in rec.traces.add(block):
-            rec.writer.write_trace(t_ns, gyro, accel, temp_c, n)
-            if rec.soak is not None:
-                rec.soak.add_imu_temperature(t_ns, temp_c)
+        try:
+            if rec.full_rate:
+                rec.writer.write_imu(block)
+            for t_ns, gyro, accel, temp_c, n in rec.traces.add(block):
+                rec.writer.write_trace(t_ns, gyro, accel, temp_c, n)
+                if rec.soak is not None:
+                    rec.soak.add_imu_temperature(t_ns, temp_c)
+        except RecorderError as exc:
+            self._recording_failed(rec, exc)
 
     def _on_imu_raw(self, data: bytes) -> None:
         rec = self._recording
-        if rec is not None and rec.full_rate and self._record_raw:
-            rec.writer.write_raw(self.clock.now_ns(), data)
+        if rec is not None and rec.full_rate and self._record_raw and not rec.failed:
+            try:
+                rec.writer.write_raw(self.clock.now_ns(), data)
+            except RecorderError as exc:
+                self._recording_failed(rec, exc)
+
+    def _recording_failed(self, rec: _Recording, exc: RecorderError) -> None:
+        # Raised in a listener or a poll, the error would end the IMU stream or the poll timer; kept
+        # as a fault, the engine stops at its next wait with the hardware still answering.
+        rec.failed = True
+        if self._fault is None:
+            self._fault = RecordingFailed(f"recording failed: {exc}")
 
     # -- periodic polls -----------------------------------------------------------------------------
 
@@ -234,31 +263,42 @@ class Engine:
         try:
             state = await self.devices.table.read_state()
         except Exception as exc:
-            self._fault = f"rate table stopped answering: {exc}"
+            if self._fault is None:
+                self._fault = DeviceFault(f"rate table stopped answering: {exc}")
             return
         self._last_table = state
         rec = self._recording
-        if rec is not None:
-            rec.writer.write_table_state(
-                state.t_ns, state.angle_deg, state.rate_dps, state.status, state.fault
-            )
-        if state.estop or state.faulted:
-            self._fault = f"rate table fault {state.fault}{' (e-stop)' if state.estop else ''}"
+        if rec is not None and not rec.failed:
+            try:
+                rec.writer.write_table_state(
+                    state.t_ns, state.angle_deg, state.rate_dps, state.status, state.fault
+                )
+            except RecorderError as exc:
+                self._recording_failed(rec, exc)
+        if (state.estop or state.faulted) and self._fault is None:
+            estop = " (e-stop)" if state.estop else ""
+            self._fault = DeviceFault(f"rate table fault {_fault_name(state.fault)}{estop}")
 
     async def _poll_chamber(self) -> None:
         try:
             state = await self.devices.chamber.read_state()
         except Exception as exc:
-            self._fault = f"chamber stopped answering: {exc}"
+            if self._fault is None:
+                self._fault = DeviceFault(f"chamber stopped answering: {exc}")
             return
         self._last_chamber = state
         rec = self._recording
-        if rec is not None:
-            rec.writer.write_chamber_state(state.t_ns, state.air_c, state.setpoint_c, state.mode, state.alarm)
+        if rec is not None and not rec.failed:
+            try:
+                rec.writer.write_chamber_state(
+                    state.t_ns, state.air_c, state.setpoint_c, state.mode, state.alarm
+                )
+            except RecorderError as exc:
+                self._recording_failed(rec, exc)
             if rec.soak is not None:
                 rec.soak.add_chamber(state.t_ns, state.air_c, state.setpoint_c)
-        if state.alarm:
-            self._fault = f"chamber alarm {state.alarm}"
+        if state.alarm and self._fault is None:
+            self._fault = DeviceFault(f"chamber alarm {state.alarm}")
         self.view.chamber(state, self._recent[-1].temperature_c[-1] if self._recent else None)
 
     def _start_table_polling(self) -> None:
@@ -280,20 +320,30 @@ class Engine:
     def _raise_on_fault(self) -> None:
         if self._fault is not None:
             fault, self._fault = self._fault, None
-            raise DeviceFault(fault)
+            raise fault
 
     # -- recording ----------------------------------------------------------------------------------
 
     def _begin(
-        self, step: Step, kind: str, *, full_rate: bool, soak: SoakMonitor | None = None
+        self,
+        step: Step,
+        kind: str,
+        *,
+        full_rate: bool,
+        soak: SoakMonitor | None = None,
+        segment_id: str | None = None,
+        announce: bool = True,
     ) -> _Recording:
-        attempts = self.journal.mark_running(step.id, self.clock.now_ns())
-        name = step.id if attempts <= 1 else f"{step.id}/attempt{attempts}"
+        """Journal the step as running and open its file. ``segment_id`` names a segment that is not a
+        plan step (a resumed soak, a pose check), journaled and recorded under its own id."""
+        recorded = step if segment_id is None else replace(step, id=segment_id)
+        attempts = self.journal.mark_running(recorded.id, self.clock.now_ns())
+        name = recorded.id if attempts <= 1 else f"{recorded.id}/attempt{attempts}"
         path = segment_path(self.data_dir, name)
         writer = SegmentWriter(path, station_meta=self._station_meta, procedure_meta=self._procedure_meta)
         counters = self.devices.imu.counters
         rec = _Recording(
-            step=step,
+            step=recorded,
             writer=writer,
             start_ns=self.clock.now_ns(),
             kind=kind,
@@ -305,8 +355,19 @@ class Engine:
             retries0=self._retries_counter(),
         )
         self._recording = rec
-        self.view.step(step, self._plan_position(step))
+        if announce:
+            self._started(step)
         return rec
+
+    def _complete(self, rec: _Recording) -> None:
+        """End a recording that is not a measurement and mark its step done with its file."""
+        _, path = self._end(rec)
+        self.journal.mark_done(rec.step.id, self.clock.now_ns(), path.name)
+
+    def _started(self, step: Step) -> None:
+        self.view.step(step, self._plan_position(step))
+        if self._on_step is not None:
+            self._on_step(step)
 
     def _plan_position(self, step: Step) -> tuple[int, int]:
         ids = [s.id for s in self.plan]
@@ -332,10 +393,11 @@ class Engine:
         )
 
     def _end(self, rec: _Recording) -> tuple[SegmentRecord, Path]:
+        self._raise_on_fault()
         record = self._record_for(rec)
         rec.writer.write_segment(record)
-        self._recording = None
         path = rec.writer.finish()
+        self._recording = None
         if rec.full_rate:
             self._segments[record.segment_id] = rec.writer.collected_segment()
         return record, path
@@ -351,14 +413,16 @@ class Engine:
                 log.error("%s", exc)
 
     def _loss_fraction(self, record: SegmentRecord) -> float:
-        expected = record.frames + record.lost + record.rejected
-        return 0.0 if expected == 0 else (record.lost + record.rejected) / expected
+        # A frame rejected by its checksum also leaves a gap in the sequence: it is counted in lost.
+        expected = record.frames + record.lost
+        return 0.0 if expected == 0 else record.lost / expected
 
     # -- the campaign --------------------------------------------------------------------------------
 
     async def run(self) -> EngineResult:
         """Execute every step not yet done; on any abort leave the hardware safe and re-raise."""
         try:
+            self._set_aside_unfinished_files()
             await self._prepare()
             for step in self.plan:
                 if self.journal.is_done(step.id):
@@ -367,6 +431,14 @@ class Engine:
                 await self._execute(step)
                 self.journal.advance_clock(self.clock.now_ns())
             return self._finish()
+        except (RecorderError, JournalError) as exc:
+            # Disk full, read-only or removed: a pause like any other, with every finished file kept.
+            await self._safe_stop(exc)
+            raise RecordingFailed(f"recording failed: {exc}") from exc
+        except (ModbusError, TableError) as exc:
+            # The drivers have already retried and reconnected: what is left is a device fault.
+            await self._safe_stop(exc)
+            raise DeviceFault(str(exc)) from exc
         except BaseException as exc:
             await self._safe_stop(exc)
             raise
@@ -374,6 +446,22 @@ class Engine:
             self._stop_table_polling()
             if self._chamber_timer is not None:
                 self._chamber_timer.cancel()
+
+    def _set_aside_unfinished_files(self) -> None:
+        """Move every file in ``data/`` that is not the file of a done step to ``data/incomplete/``: a
+        partial file of the step a kill interrupted, or a finished one the journal never marked done. The
+        fitter, which reads ``data/*.mcap``, then sees each segment exactly once."""
+        steps = self.journal.steps()
+        if not steps or not self.data_dir.is_dir():
+            return  # a new campaign: nothing of an earlier run to set aside
+        kept = {row.file for row in steps if row.state == "done" and row.file}
+        for path in sorted(self.data_dir.iterdir()):
+            if not path.is_file() or path.name in kept:
+                continue
+            if path.name.endswith((".mcap", ".mcap" + PART_SUFFIX)):
+                moved = move_aside(path, INCOMPLETE_DIR)
+                detail = {"message": "unfinished file set aside", "file": str(moved.relative_to(self.dir))}
+                self.journal.log_event(self.clock.now_ns(), "info", detail)
 
     def _note_done(self, step: Step) -> None:
         if step.pose is not None and step.kind in {"pose", "rate", "static", "noise"}:
@@ -392,6 +480,16 @@ class Engine:
         await self._poll_chamber()
         self._raise_on_fault()
         state = await d.table.read_state()
+        if state.fault == TableFault.WATCHDOG and not state.estop:
+            # A host that froze or died left the watchdog's own fault, with the table braked to rest: the
+            # next session resets it (drivers/TABLE_MAP.md). Any other fault needs a person.
+            if state.moving:
+                await d.table.wait_at_rest(STOP_TIMEOUT_S)
+            await d.table.reset_fault()
+            self.journal.log_event(
+                self.clock.now_ns(), "info", {"message": "reset the watchdog fault an earlier session left"}
+            )
+            state = await d.table.read_state()
         if state.faulted or state.estop:
             raise DeviceFault(f"rate table reports fault {state.fault}; clear it before starting")
         if state.moving:
@@ -440,8 +538,7 @@ class Engine:
             await self._wait(chunk)
             remaining -= chunk
             self.view.status(f"IMU warm-up: {remaining / 60:.1f} min left")
-        self._end(rec)
-        self.journal.mark_done(step.id, self.clock.now_ns(), None)
+        self._complete(rec)
 
     def _soak_criteria(self, *, restabilise: bool) -> SoakCriteria:
         p = self.procedure
@@ -472,10 +569,8 @@ class Engine:
         monitor = SoakMonitor(
             self._soak_criteria(restabilise=False), self.clock.now_ns(), floor_from_air=True
         )
-        if resumed:
-            rec = self._begin_resoak(soak_step, monitor)
-        else:
-            rec = self._begin(soak_step, "soak", full_rate=False, soak=monitor)
+        resoak_id = f"{soak_step.id}/resoak-{self.clock.now_ns()}" if resumed else None
+        rec = self._begin(soak_step, "soak", full_rate=False, soak=monitor, segment_id=resoak_id)
         await chamber.set_mode("auto")
         # Ramp: the engine steps the set point, since not every controller has a ramp register.
         state = await chamber.read_state()
@@ -501,17 +596,7 @@ class Engine:
         self.journal.log_event(
             self.clock.now_ns(), "soak", {"point": step.point, "setpoint_c": target_c, "phase": "stable"}
         )
-        self._end(rec)
-        if not resumed:
-            self.journal.mark_done(soak_step.id, self.clock.now_ns(), None)
-
-    def _begin_resoak(self, soak_step: Step, monitor: SoakMonitor) -> _Recording:
-        path = segment_path(self.data_dir, f"{soak_step.id}/resumed{self.clock.now_ns()}")
-        writer = SegmentWriter(path, station_meta=self._station_meta, procedure_meta=self._procedure_meta)
-        rec = _Recording(soak_step, writer, self.clock.now_ns(), "soak", False, soak=monitor)
-        self._recording = rec
-        self.view.step(soak_step, self._plan_position(soak_step))
-        return rec
+        self._complete(rec)
 
     async def _wait_stable(self, monitor: SoakMonitor, what: str) -> None:
         poll_s = min(self.station.chamber.poll_period_s, 10.0)
@@ -660,24 +745,24 @@ class Engine:
             self._pose = detected
             self._pose_verified = True
         await self.devices.table.enable()
-        self._end(rec)
-        self.journal.mark_done(step.id, self.clock.now_ns(), None)
+        self._complete(rec)
 
     async def _ensure_pose(self, step: Step) -> None:
         """After a resume, the pose is confirmed by the operator and verified before measuring."""
         if self._pose_verified and self._pose == step.pose:
             return
         verify = Step(
-            f"{step.id}/pose-check", "pose", point=step.point, setpoint_c=step.setpoint_c, pose=step.pose
+            f"{step.id}/pose-check-{self.clock.now_ns()}",
+            "pose",
+            point=step.point,
+            setpoint_c=step.setpoint_c,
+            pose=step.pose,
         )
-        path = segment_path(self.data_dir, f"{verify.id}{self.clock.now_ns()}")
-        writer = SegmentWriter(path, station_meta=self._station_meta, procedure_meta=self._procedure_meta)
-        rec = _Recording(verify, writer, self.clock.now_ns(), "settle", False)
-        self._recording = rec
+        rec = self._begin(verify, "settle", full_rate=False, announce=False)
         await self._ensure_table_safe()
         await self._request_pose(verify, rec, reason=f"resuming: confirm the fixture is in {step.pose}")
         await self.devices.table.enable()
-        self._end(rec)
+        self._complete(rec)
 
     # -- measurement segments ------------------------------------------------------------------------
 
@@ -720,10 +805,13 @@ class Engine:
         rate = step.commanded_rate_dps
         await table.set_rate(rate, self.procedure.accel_dps2)
         poll_s = self.station.table.poll_period_s
+        # The table is polled at its own period (a clock timer); the engine looks at the latest state
+        # in longer waits, which keeps a dry-run's clock loop short without coarser /table/state.
+        check_s = max(poll_s, RATE_CHECK_S)
         waited = 0.0
         while True:
-            await self._wait(poll_s)
-            waited += poll_s
+            await self._wait(check_s)
+            waited += check_s
             state = self._last_table
             if (
                 state is not None
@@ -741,11 +829,13 @@ class Engine:
         margin_deg = 2.0 * abs(rate) * poll_s
         target = settle_deg + record_deg + margin_deg
         while True:
-            await self._wait(poll_s)
             state = self._last_table
-            if state is not None and abs(state.angle_deg - start_angle) >= target:
+            turned = abs(state.angle_deg - start_angle) if state is not None else 0.0
+            if turned >= target:
                 return
-            self.view.progress(abs(state.angle_deg - start_angle) / target if state else 0.0)
+            self.view.progress(turned / target)
+            remaining_s = (target - turned) / abs(rate)
+            await self._wait(min(check_s, max(poll_s, remaining_s)))
 
     async def _static_segment(self, step: Step) -> None:
         table = self.devices.table
@@ -781,6 +871,7 @@ class Engine:
     async def _fit(self, step: Step) -> None:
         assert step.point is not None
         self.journal.mark_running(step.id, self.clock.now_ns())
+        self._started(step)
         segments = self._point_segments(step.point)
         result = fit_point(
             segments,
@@ -803,6 +894,7 @@ class Engine:
 
     def _model(self, step: Step) -> None:
         self.journal.mark_running(step.id, self.clock.now_ns())
+        self._started(step)
         calibration = self.build_calibration()
         path = self.dir / "calibration.json"
         write_atomic(path, dumps_calibration(calibration))
@@ -860,6 +952,14 @@ class Engine:
         with contextlib.suppress(Exception):
             self.journal.log_event(self.clock.now_ns(), kind, {"message": reason})
             self.journal.advance_clock(self.clock.now_ns())
+
+
+def _fault_name(code: int) -> str:
+    """``4 (DRIVE)``: the table's fault code with its name from the map, when it has one."""
+    try:
+        return f"{code} ({TableFault(code).name})"
+    except ValueError:
+        return str(code)
 
 
 def quality_failures(calibration: dict[str, Any]) -> list[str]:

@@ -9,26 +9,30 @@ seed gives the same numbers.
 from __future__ import annotations
 
 import asyncio
-import contextlib
 import json
+import os
 import signal
 import sys
+from collections.abc import Callable
+from dataclasses import dataclass
 from datetime import UTC, datetime
 from pathlib import Path
 from typing import Any
 
 import yaml
 
-from drivers.clock import NS_PER_S, RealClock, VirtualClock
-from drivers.config import validate_data
+from drivers.clock import NS_PER_S, Clock, RealClock, Timer, VirtualClock
+from drivers.config import ConfigError, validate_data
 from drivers.operator import FixtureOperator, Operator, OperatorResponse, PoseRequest
 from drivers.station import Station
-from orchestrator.cli import EXIT_OK, UsageError
+from drivers.table import TableFault
+from orchestrator.cli import EXIT_BAD_INPUT, EXIT_OK, UsageError
 from orchestrator.commands import (
     Campaign,
     build_devices,
     ensure_new_campaign_dir,
     load_procedure_text,
+    open_campaign_for_resume,
     read_text,
     resolve_procedure_path,
     run_engine,
@@ -36,19 +40,24 @@ from orchestrator.commands import (
     sha256_text,
     software_version,
     write_campaign_inputs,
+    write_campaign_report,
 )
 from orchestrator.engine import write_atomic
 from orchestrator.journal import Journal
 from orchestrator.terminal_operator import TerminalOperator
-from procedures.plan import build_plan
+from procedures.plan import Step, build_plan
 from procedures.schema import check_against_station
+from simulators.faults import FaultPlan
+from simulators.imu_server import ImuFaults
 from simulators.lab import SimLab
-from simulators.truth import default_truth, load_truth, parse_truth
+from simulators.truth import Truth, default_truth, load_truth, parse_truth
 
 TRUTH_FILE = "truth.yaml"
 TRUTH_AT_POINTS_FILE = "truth_at_points.json"
 # Several world seconds per clock step keep the pty busy without holding much in memory.
-DRY_RUN_MAX_STEP_S = 1.0
+DRY_RUN_MAX_STEP_S = 10.0
+DEFAULT_EPOCH = "2026-01-01T00:00:00Z"
+OPERATOR_MODES = ("auto", "prompt")
 
 
 def parse_epoch(text: str) -> int:
@@ -62,6 +71,163 @@ def parse_epoch(text: str) -> int:
     if moment.tzinfo is None:
         moment = moment.replace(tzinfo=UTC)
     return round(moment.timestamp()) * NS_PER_S
+
+
+DEFAULT_EPOCH_NS = parse_epoch(DEFAULT_EPOCH)
+
+
+# -- fault injection ------------------------------------------------------------------------------------
+
+FAULT_ACTIONS = (
+    "chamber_alarm",
+    "table_fault",
+    "estop",
+    "chamber_mute",
+    "table_disconnect",
+    "chamber_disconnect",
+    "table_drop_replies",
+    "chamber_drop_replies",
+    "sigint",
+    "sigterm",
+)
+_DRIVE_FAULTS = (TableFault.OVERSPEED, TableFault.DRIVE, TableFault.LIMIT)
+
+
+@dataclass(frozen=True)
+class ScheduledFault:
+    """A fault that strikes ``delay_s`` clock seconds after the engine starts step ``step_id`` (the first
+    time it starts it, in this run).
+
+    ``action``: ``chamber_alarm`` (``value`` = alarm code), ``table_fault`` (``value`` = drive fault
+    code 3, 4 or 5), ``estop``, ``chamber_mute`` (the chamber stops answering for good),
+    ``table_disconnect`` / ``chamber_disconnect`` (the link is cut for ``value`` seconds),
+    ``table_drop_replies`` / ``chamber_drop_replies`` (``value`` = fraction of replies lost for the rest
+    of the run), ``sigint`` / ``sigterm`` (the signal is sent to this process: Ctrl-C or a kill).
+    """
+
+    step_id: str
+    delay_s: float
+    action: str
+    value: float = 0.0
+
+    def __post_init__(self) -> None:
+        if self.action not in FAULT_ACTIONS:
+            raise ValueError(f"fault action {self.action!r}; allowed: {', '.join(FAULT_ACTIONS)}")
+        if not self.delay_s >= 0.0:
+            raise ValueError(f"fault delay_s must be >= 0 (got {self.delay_s})")
+        if self.action == "table_fault" and int(self.value) not in _DRIVE_FAULTS:
+            raise ValueError(f"table_fault value must be a drive fault code 3, 4 or 5 (got {self.value:g})")
+        if self.action.endswith("_disconnect") and not self.value > 0.0:
+            raise ValueError(f"{self.action} value is the outage in seconds, > 0 (got {self.value:g})")
+        if self.action.endswith("_drop_replies") and not 0.0 < self.value <= 1.0:
+            raise ValueError(f"{self.action} value is a fraction in (0, 1] (got {self.value:g})")
+        if self.action == "chamber_alarm" and not (self.value >= 1 and self.value == int(self.value)):
+            raise ValueError(f"chamber_alarm value is an alarm code >= 1 (got {self.value:g})")
+
+
+@dataclass
+class LabFaults:
+    """What goes wrong in a dry-run's simulated lab: Modbus fault plans and IMU faults from the start
+    (IMU times are absolute virtual ns), wrong poses the fixture takes instead of the next requested
+    ones, and faults scheduled relative to plan steps."""
+
+    chamber: FaultPlan | None = None
+    table: FaultPlan | None = None
+    imu: ImuFaults | None = None
+    wrong_poses: tuple[str, ...] = ()
+    scheduled: tuple[ScheduledFault, ...] = ()
+
+
+def check_scheduled_faults(faults: LabFaults | None, plan: list[Step]) -> None:
+    """Refuse scheduled faults that name steps the plan does not have (they would never strike)."""
+    ids = {step.id for step in plan}
+    unknown = sorted({f.step_id for f in (faults.scheduled if faults else ())} - ids)
+    if unknown:
+        raise ValueError(f"scheduled faults name steps not in the plan: {', '.join(unknown)}")
+
+
+class FaultScheduler:
+    """Arms each :class:`ScheduledFault` as a one-shot clock timer when its step starts."""
+
+    def __init__(self, lab: SimLab, clock: Clock, scheduled: tuple[ScheduledFault, ...]) -> None:
+        self._lab = lab
+        self._clock = clock
+        self._pending: dict[str, list[ScheduledFault]] = {}
+        for fault in scheduled:
+            self._pending.setdefault(fault.step_id, []).append(fault)
+        self._timers: list[Timer] = []
+        self.fired: list[tuple[int, ScheduledFault]] = []
+
+    def on_step(self, step: Step) -> None:
+        for fault in self._pending.pop(step.id, []):
+            if fault.delay_s == 0.0:
+                self._apply(fault)
+            else:
+                self._arm(fault)
+
+    def _arm(self, fault: ScheduledFault) -> None:
+        timer: Timer | None = None
+
+        async def fire() -> None:
+            assert timer is not None
+            timer.cancel()
+            self._apply(fault)
+
+        timer = self._clock.every(fault.delay_s, fire, name=f"fault {fault.action}")
+        self._timers.append(timer)
+
+    def cancel(self) -> None:
+        for timer in self._timers:
+            timer.cancel()
+
+    def _apply(self, fault: ScheduledFault) -> None:
+        lab = self._lab
+        now_ns = self._clock.now_ns()
+        self.fired.append((now_ns, fault))
+        action, value = fault.action, fault.value
+        if action == "chamber_alarm":
+            lab.world.set_chamber_alarm(now_ns, int(value))
+        elif action == "table_fault":
+            lab.table.inject_fault(TableFault(int(value)))
+        elif action == "estop":
+            lab.table.press_estop()
+        elif action == "chamber_mute":
+            _plan_of(lab.chamber, lab.seed).mute(now_ns)
+        elif action.endswith("_disconnect"):
+            server = lab.table if action.startswith("table") else lab.chamber
+            _plan_of(server, lab.seed).disconnect(now_ns, now_ns + round(value * NS_PER_S))
+        elif action.endswith("_drop_replies"):
+            server = lab.table if action.startswith("table") else lab.chamber
+            _plan_of(server, lab.seed).drop_replies(value, start_ns=now_ns)
+        else:
+            os.kill(os.getpid(), signal.SIGINT if action == "sigint" else signal.SIGTERM)
+
+
+def _plan_of(server: Any, seed: int) -> FaultPlan:
+    if server.faults is None:
+        server.faults = FaultPlan(seed=seed)
+    plan: FaultPlan = server.faults
+    return plan
+
+
+def _new_lab(
+    truth: Truth, seed: int, clock: VirtualClock, faults: LabFaults | None, *, pose: str | None = None
+) -> SimLab:
+    faults = faults or LabFaults()
+    lab = SimLab(
+        truth,
+        seed,
+        clock,
+        initial_pose=pose,
+        chamber_faults=faults.chamber,
+        table_faults=faults.table,
+        imu_faults=faults.imu,
+    )
+    lab.fixture.wrong_poses.extend(faults.wrong_poses)
+    return lab
+
+
+# -- the operator of a dry-run -------------------------------------------------------------------------
 
 
 class PromptedFixture:
@@ -114,7 +280,12 @@ def write_truth_at_points(campaign_dir: Path, lab: SimLab, journal: Journal) -> 
 
 
 async def _run_dry(
-    campaign: Campaign, journal: Journal, lab: SimLab, clock: VirtualClock, operator_mode: str
+    campaign: Campaign,
+    journal: Journal,
+    lab: SimLab,
+    clock: VirtualClock,
+    operator_mode: str,
+    faults: LabFaults | None,
 ) -> int:
     """Run the engine against a started lab; the station is the lab's, its ports and pty of this run."""
     station, _ = _station_model(lab, str(campaign.dir / "station.yaml"))
@@ -123,29 +294,69 @@ async def _run_dry(
     devices.devices.imu.set_anchor(lab.world.start_ns, 0)
     lab.attach_reader(clock, devices.devices.imu)
     live = Campaign(campaign.dir, campaign.procedure_text, campaign.station_text, campaign.procedure, station)
-    code = await run_engine(live, journal, devices)
+    scheduler = FaultScheduler(lab, clock, faults.scheduled if faults else ())
+    try:
+        code = await run_engine(live, journal, devices, on_step=scheduler.on_step)
+    finally:
+        scheduler.cancel()
     write_truth_at_points(campaign.dir, lab, journal)
     return code
 
 
-def dry_run(
-    *, procedure: str, truth_path: Path | None, seed: int, epoch: str, out_dir: Path, operator: str
+def _bad_input(exc: ConfigError | UsageError) -> int:
+    text = exc.one_line() if isinstance(exc, ConfigError) else str(exc)
+    print(f"fogcal: {text}", file=sys.stderr)
+    return EXIT_BAD_INPUT
+
+
+def run_dry_campaign(
+    out_dir: Path,
+    *,
+    procedure: str | Path = "quick",
+    truth: Truth | None = None,
+    seed: int = 1,
+    epoch_ns: int = DEFAULT_EPOCH_NS,
+    operator: str = "auto",
+    faults: LabFaults | None = None,
+    on_lab: Callable[[SimLab], None] | None = None,
 ) -> int:
-    start_ns = parse_epoch(epoch)
+    """A dry-run campaign in ``out_dir``; returns the exit code ``fogcal dry-run`` would (bad input: 2,
+    after a one-line message on stderr). ``on_lab`` sees the simulated lab after the run, before its
+    servers stop (e.g. ``lab.table.command_log``); an internal error raises."""
+    try:
+        return _run_dry_campaign(out_dir, procedure, truth, seed, epoch_ns, operator, faults, on_lab)
+    except (ConfigError, UsageError) as exc:
+        return _bad_input(exc)
+
+
+def _run_dry_campaign(
+    out_dir: Path,
+    procedure: str | Path,
+    truth: Truth | None,
+    seed: int,
+    epoch_ns: int,
+    operator: str,
+    faults: LabFaults | None,
+    on_lab: Callable[[SimLab], None] | None,
+) -> int:
+    if operator not in OPERATOR_MODES:
+        raise UsageError(f"--operator {operator!r}: allowed: {', '.join(OPERATOR_MODES)}")
     procedure_path = resolve_procedure_path(procedure)
     procedure_text = read_text(procedure_path)
     proc = load_procedure_text(procedure_text, str(procedure_path))
-    truth = load_truth(truth_path) if truth_path is not None else default_truth()
+    check_scheduled_faults(faults, build_plan(proc))
+    truth = truth if truth is not None else default_truth()
     truth_text = truth.to_yaml()
-    ensure_new_campaign_dir(out_dir)
 
     async def main() -> int:
-        clock = VirtualClock(start_ns, max_step_s=DRY_RUN_MAX_STEP_S)
-        lab = SimLab(truth, seed, clock)
+        clock = VirtualClock(epoch_ns, max_step_s=DRY_RUN_MAX_STEP_S)
+        lab = _new_lab(truth, seed, clock, faults)
         await lab.start()
         try:
+            # The lab is listening but nothing has been sent to it: refuse before any command.
             station, station_text = _station_model(lab, str(out_dir / "station.yaml"))
             check_against_station(proc, station)
+            ensure_new_campaign_dir(out_dir)
             campaign = Campaign(out_dir, procedure_text, station_text, proc, station)
             write_campaign_inputs(campaign)
             write_atomic(out_dir / TRUTH_FILE, truth_text)
@@ -158,20 +369,35 @@ def dry_run(
                     "procedure_name": proc.name,
                     "dry_run": True,
                     "seed": seed,
-                    "epoch_ns": start_ns,
+                    "epoch_ns": epoch_ns,
                     "truth_sha256": sha256_text(truth_text),
                     "software_version": software_version(),
-                    "created_ns": start_ns,
+                    "created_ns": epoch_ns,
                 },
             )
             try:
-                return await _run_dry(campaign, journal, lab, clock, operator)
+                return await _run_dry(campaign, journal, lab, clock, operator, faults)
             finally:
                 journal.close()
         finally:
-            await lab.stop()
+            try:
+                if on_lab is not None:
+                    on_lab(lab)
+            finally:
+                await lab.stop()
 
     return asyncio.run(main())
+
+
+def dry_run(
+    *, procedure: str, truth_path: Path | None, seed: int, epoch: str, out_dir: Path, operator: str
+) -> int:
+    """``fogcal dry-run``."""
+    truth = load_truth(truth_path) if truth_path is not None else None
+    code = run_dry_campaign(
+        out_dir, procedure=procedure, truth=truth, seed=seed, epoch_ns=parse_epoch(epoch), operator=operator
+    )
+    return write_campaign_report(out_dir, code)
 
 
 def _last_pose(campaign: Campaign, journal: Journal) -> str | None:
@@ -183,12 +409,13 @@ def _last_pose(campaign: Campaign, journal: Journal) -> str | None:
     return pose
 
 
-def resume_dry_run(campaign: Campaign, journal: Journal) -> int:
+def resume_dry_run(campaign: Campaign, journal: Journal, *, faults: LabFaults | None = None) -> int:
     """Restart the simulators from the recorded truth and seed, on a clock continuing the journal's."""
+    check_scheduled_faults(faults, build_plan(campaign.procedure))
     meta = journal.meta()
     truth_path = campaign.dir / TRUTH_FILE
     truth = parse_truth(read_text(truth_path), name=str(truth_path))
-    seed = int(meta.get("seed", 1))
+    seed = int(meta.get("seed") or 1)
     restarts = sum(1 for event in journal.events() if event.kind == "resume")
     # A new power-on of the simulated lab: a fresh noise stream, the fixture where it was left.
     world_seed = seed + 1_000_003 * (restarts + 1)
@@ -198,41 +425,76 @@ def resume_dry_run(campaign: Campaign, journal: Journal) -> int:
 
     async def main() -> int:
         clock = VirtualClock(start_ns, max_step_s=DRY_RUN_MAX_STEP_S)
-        lab = SimLab(truth, world_seed, clock, initial_pose=pose)
+        lab = _new_lab(truth, world_seed, clock, faults, pose=pose)
         await lab.start()
         try:
-            return await _run_dry(campaign, journal, lab, clock, "auto")
+            return await _run_dry(campaign, journal, lab, clock, "auto", faults)
         finally:
             await lab.stop()
 
     return asyncio.run(main())
 
 
+def resume_dry_campaign(
+    out_dir: Path, *, faults: LabFaults | None = None, remeasure: int | None = None
+) -> int:
+    """``fogcal resume DIR [--remeasure POINT]`` of a dry-run, with ``faults`` in the restarted lab."""
+    try:
+        opened = open_campaign_for_resume(out_dir, remeasure=remeasure)
+        if opened is None:
+            return EXIT_OK
+        campaign, journal = opened
+        try:
+            if not journal.meta()["dry_run"]:
+                raise UsageError(f"{out_dir}: not a dry-run campaign; resume it with 'fogcal resume'")
+            return resume_dry_run(campaign, journal, faults=faults)
+        finally:
+            journal.close()
+    except (ConfigError, UsageError) as exc:
+        return _bad_input(exc)
+
+
 def simulate(*, truth_path: Path | None, seed: int, speed: float) -> int:
-    """``fogcal simulate``: the simulated station as a long-lived process in scaled real time."""
-    if speed <= 0:
-        raise UsageError(f"--speed {speed}: must be > 0")
+    """``fogcal simulate``: the simulated station as a long-lived process in scaled real time.
+
+    Prints the station file that points at it on stdout (flushed at once, so a parent can read it from a
+    pipe), then serves until SIGINT or SIGTERM, shuts every server down, closes the pty and returns 0.
+    """
+    if not 0 < speed <= 10_000:
+        raise UsageError(f"--speed {speed:g}: must be > 0 and at most 10000 (simulated seconds per second)")
     truth = load_truth(truth_path) if truth_path is not None else default_truth()
 
     async def main() -> int:
-        clock = RealClock(speed=speed)
-        lab = SimLab(truth, seed, clock)
-        await lab.start()
         stop = asyncio.Event()
         loop = asyncio.get_running_loop()
+        # Installed before anything binds, so that an early Ctrl-C still shuts down cleanly.
         for signum in (signal.SIGINT, signal.SIGTERM):
             loop.add_signal_handler(signum, stop.set)
+        clock = RealClock(speed=speed)
+        lab = SimLab(truth, seed, clock)
         try:
+            await lab.start()
             lab.start_realtime_imu()
-            sys.stdout.write("# fogcal simulate: station file for 'fogcal run --station'\n")
-            sys.stdout.write(lab.station_yaml(clock_speed=speed))
+            station = lab.station(clock_speed=speed)
+            station["clock_speed"] = speed
+            sys.stdout.write(
+                "# fogcal simulate: station file for 'fogcal run --station' "
+                f"(pid {os.getpid()}, seed {seed}, {speed:g}x real time; stop with SIGTERM or Ctrl-C)\n"
+            )
+            # "..." (the YAML end-of-document marker) tells a reader of the pipe that the station is whole.
+            sys.stdout.write(yaml.safe_dump(station, sort_keys=False, explicit_end=True))
             sys.stdout.flush()
             await stop.wait()
         finally:
+            await lab.stop()
             for signum in (signal.SIGINT, signal.SIGTERM):
                 loop.remove_signal_handler(signum)
-            with contextlib.suppress(Exception):
-                await lab.stop()
+        imu = lab.imu.counters
+        print(
+            f"fogcal simulate: stopped; the IMU sent {imu.bytes_sent} bytes and discarded "
+            f"{imu.bytes_discarded} that found the pty full (a reader too slow or not there)",
+            file=sys.stderr,
+        )
         return EXIT_OK
 
     return asyncio.run(main())

@@ -15,6 +15,8 @@ from collections import deque
 from dataclasses import dataclass
 from enum import Enum
 
+import numpy as np
+
 NS_PER_S = 1_000_000_000
 
 
@@ -93,16 +95,14 @@ class SoakMonitor:
         t_last = self._samples[-1][0]
         if t_last - t_first < self._window_ns:
             return None
-        n = len(self._samples)
-        ts = [(t - t_last) / NS_PER_S for t, _ in self._samples]
-        ys = [y for _, y in self._samples]
-        t_mean = sum(ts) / n
-        y_mean = sum(ys) / n
-        sxx = sum((t - t_mean) ** 2 for t in ts)
+        samples = np.array(self._samples, dtype=np.float64)
+        ts = (samples[:, 0] - t_last) / NS_PER_S
+        ys = samples[:, 1]
+        dt = ts - ts.mean()
+        sxx = float(dt @ dt)
         if sxx == 0.0:
             return None
-        sxy = sum((t - t_mean) * (y - y_mean) for t, y in zip(ts, ys, strict=True))
-        return sxy / sxx * 60.0
+        return float(dt @ (ys - ys.mean())) / sxx * 60.0
 
     def status(self) -> SoakStatus:
         c = self.criteria

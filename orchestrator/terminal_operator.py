@@ -8,7 +8,9 @@ work out which axis is which from a label.
 from __future__ import annotations
 
 import asyncio
+import contextlib
 import sys
+import threading
 from collections.abc import Callable
 from typing import TextIO
 
@@ -70,12 +72,39 @@ class TerminalOperator:
         out.write("Open the chamber, flip the fixture, close the chamber, then press Enter ")
         out.write("(type 'a' and Enter to stop the campaign; it can be resumed).\n> ")
         out.flush()
-        line = await asyncio.get_running_loop().run_in_executor(None, self._read_line)
+        line = await self._read_line_async()
         if line == "":
             return OperatorResponse("abort", "end of input at the terminal")
         if line.strip().lower() in {"a", "abort", "q", "quit"}:
             return OperatorResponse("abort", "operator stopped the campaign")
         return OperatorResponse("done", "confirmed at the terminal")
+
+    async def _read_line_async(self) -> str:
+        # A daemon thread rather than the loop's executor: an interrupted prompt leaves the thread
+        # blocked on the terminal, and asyncio.run would wait for an executor thread at shutdown.
+        loop = asyncio.get_running_loop()
+        answer: asyncio.Future[str] = loop.create_future()
+
+        def deliver(line: str | None, error: BaseException | None) -> None:
+            if answer.done():
+                return
+            if error is not None:
+                answer.set_exception(error)
+            else:
+                answer.set_result(line or "")
+
+        def read() -> None:
+            try:
+                line = self._read_line()
+            except Exception as exc:
+                with contextlib.suppress(RuntimeError):
+                    loop.call_soon_threadsafe(deliver, None, exc)
+                return
+            with contextlib.suppress(RuntimeError):
+                loop.call_soon_threadsafe(deliver, line, None)
+
+        threading.Thread(target=read, name="terminal prompt", daemon=True).start()
+        return await answer
 
     async def close(self) -> None:
         return None

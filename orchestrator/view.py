@@ -29,6 +29,10 @@ class View(Protocol):
     def close(self) -> None: ...
 
 
+def _temperature(temp_c: float | None) -> str:
+    return "n/a" if temp_c is None else f"{temp_c:.2f} °C"
+
+
 def point_summary(point: dict[str, Any]) -> str:
     """One line per point: temperature, gyro bias and scale factor, quality."""
 
@@ -43,7 +47,7 @@ def point_summary(point: dict[str, Any]) -> str:
     failed = [name for name, c in (quality.get("checks") or {}).items() if c.get("pass") is False]
     verdict = "quality pass" if quality.get("pass", True) else f"QUALITY FAIL: {', '.join(failed)}"
     return (
-        f"point {point.get('index')} at {point.get('imu_temperature_c', float('nan')):.2f} °C (IMU): "
+        f"point {point.get('index')} at {_temperature(point.get('imu_temperature_c'))} (IMU): "
         f"gyro bias {fmt(gyro.get('bias_dph'), '°/h')}, SF {fmt(gyro.get('scale_factor_ppm'), 'ppm')}; "
         f"accel bias {fmt(accel.get('bias_ug'), 'µg')}; {verdict}"
         + (f"; unobservable: {', '.join(point['unobservable'])}" if point.get("unobservable") else "")

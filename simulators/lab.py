@@ -14,7 +14,7 @@ from typing import Any
 
 import yaml
 
-from drivers.clock import Clock, VirtualClock
+from drivers.clock import Clock, RealClock, VirtualClock
 from drivers.imu import ImuSource
 from simulators.chamber_server import ChamberServer
 from simulators.faults import FaultPlan
@@ -28,6 +28,24 @@ from simulators.world import World
 CHAMBER_LIMITS = {"min_c": -70.0, "max_c": 180.0, "max_ramp_c_per_min": 5.0}
 TABLE_LIMITS = {"max_rate_dps": 500.0, "max_accel_dps2": 200.0}
 SERIAL_BAUDRATE = 921600
+CHAMBER_POLL_PERIOD_S = 10.0
+# Real-time mode (``fogcal simulate``). Scaled time shrinks real-time margins by the speed: even the
+# table watchdog's largest timeout (u16 ms of device time, 65.535 s) is 131 ms of real time at 500×. The
+# printed station asks for a timeout of REALTIME_MARGIN_REAL_S real seconds (at most the register's
+# maximum, at least the 1 s default) so that a run process's ordinary stalls (an fsync, a fit, a loaded
+# machine) do not trip it. The IMU gets no such margin: like a UART nobody reads, it loses what the pty
+# (~20 kB, 2.5 s of frames) has no room for, and the run counts lost frames. A transmit buffer sized in
+# real time would instead hand the reader frames many lab seconds late, which is worse than losing
+# them: the reader fits sample times from arrival times, so they would be skewed without a trace.
+REALTIME_MARGIN_REAL_S = 0.5
+WATCHDOG_MAX_S = 65.535
+# The table controller checks its watchdog, and the IMU writes a burst of frames, every
+# REALTIME_TICK_REAL_S of real time whatever the speed (a fixed 10 ms clock tick would be 20 µs of real
+# time at 500×: a busy loop). A burst holds at most IMU_MAX_BURST_S of lab time (100 frames, 4 kB at
+# 200 Hz): the reader's cost is mostly per block, so tiny bursts at high speed would starve it.
+REALTIME_TICK_REAL_S = 0.01
+IMU_MAX_BURST_S = 0.5
+CONTROLLER_TICK_S = 0.01
 
 
 class SimLab:
@@ -58,6 +76,7 @@ class SimLab:
             max_rate_dps=TABLE_LIMITS["max_rate_dps"],
             max_accel_dps2=TABLE_LIMITS["max_accel_dps2"],
             faults=table_faults,
+            tick_s=_realtime_tick_s(clock, CONTROLLER_TICK_S),
         )
         self.imu = SerialImuServer(self.world, "fogcal_sim", faults=imu_faults)
         self.fixture = SimulatedFixture(self.world, clock)
@@ -82,8 +101,14 @@ class SimLab:
         clock.add_advance_hook(produce_and_drain)
 
     def start_realtime_imu(self) -> None:
-        """Emit IMU frames as the (scaled real-time) clock passes, like a free-running device."""
-        self._realtime = asyncio.get_running_loop().create_task(self.imu.run_realtime(self.clock, 1.0))
+        """Emit IMU frames as the (scaled real-time) clock passes, like a free-running device: the world
+        runs on the clock itself (speed 1 relative to it), frames the pty has no room for are lost."""
+        if self.clock.virtual:
+            raise RuntimeError("real-time IMU output needs a RealClock; a dry-run uses attach_reader()")
+        tick_s = min(_realtime_tick_s(self.clock, CONTROLLER_TICK_S), IMU_MAX_BURST_S)
+        self._realtime = asyncio.get_running_loop().create_task(
+            self.imu.run_realtime(self.clock, 1.0, tick_s=tick_s, clock_origin_ns=self.world.start_ns)
+        )
 
     async def stop(self) -> None:
         if self._realtime is not None:
@@ -126,6 +151,8 @@ class SimLab:
                         "unit_id": 1,
                     },
                     "profile": "watlow_f4t",
+                    # DESIGN §7 asks >= 0.1 Hz; a chamber's air changes over minutes.
+                    "poll_period_s": CHAMBER_POLL_PERIOD_S,
                     "limits": dict(CHAMBER_LIMITS),
                     "safe_state": {"setpoint_c": 20.0, "mode": "auto"},
                 },
@@ -147,7 +174,23 @@ class SimLab:
         )
         if clock_speed != 1.0:
             station["clock_speed"] = clock_speed
+            station["table"].update(_realtime_watchdog(clock_speed))
         return station
 
     def station_yaml(self, **kwargs: Any) -> str:
         return yaml.safe_dump(self.station(**kwargs), sort_keys=False)
+
+
+def _realtime_tick_s(clock: Clock, tick_s: float) -> float:
+    """A controller tick in clock seconds: ``tick_s``, but never shorter than REALTIME_TICK_REAL_S of
+    real time on a sped-up real clock."""
+    if isinstance(clock, RealClock):
+        return max(tick_s, REALTIME_TICK_REAL_S * clock.speed)
+    return tick_s
+
+
+def _realtime_watchdog(clock_speed: float) -> dict[str, float]:
+    """Table watchdog settings (clock seconds) of a station running ``clock_speed`` times real time."""
+    timeout_s = round(min(WATCHDOG_MAX_S, max(1.0, REALTIME_MARGIN_REAL_S * clock_speed)), 3)
+    # The driver's default ratio: five heartbeats per timeout.
+    return {"watchdog_timeout_s": timeout_s, "heartbeat_period_s": round(timeout_s / 5, 3)}
