@@ -53,6 +53,7 @@ from orchestrator.view import View
 from procedures.calibration import assemble_calibration, dumps_calibration
 from procedures.earth import pose_from_up
 from procedures.fit import fit_point
+from procedures.noise import noise_from_segments
 from procedures.plan import Step
 from procedures.schema import Procedure
 from procedures.segment import Segment, SegmentRecord, StationInfo
@@ -889,7 +890,7 @@ class Engine:
         self.journal.record_point(step.point, point)
         self.journal.mark_done(step.id, self.clock.now_ns(), path.name)
         self.view.point(point)
-        for seg_id in [s.id for s in self.plan if s.point == step.point]:
+        for seg_id in [s.id for s in self.plan if s.point == step.point and s.kind != "noise"]:
             self._segments.pop(seg_id, None)
 
     def _model(self, step: Step) -> None:
@@ -914,9 +915,22 @@ class Engine:
             procedure={"name": self.procedure.name, "sha256": self.procedure_sha256},
             campaign={"start_ns": start_ns, "end_ns": max(end_ns, self.clock.now_ns())},
             software_version=self.software_version,
-            noise=None,
+            noise=self._noise(),
             **assembler_kwargs(self.procedure, self.station),
         )
+
+    def _noise(self) -> dict[str, Any] | None:
+        """Allan-deviation noise terms of the procedure's long static record, if it has one."""
+        record = self.procedure.noise_record
+        noise_ids = [s.id for s in self.plan if s.kind == "noise"]
+        if record is None or not noise_ids:
+            return None
+        segments = [self._segments[i] for i in noise_ids if i in self._segments]
+        if not segments:
+            # Resumed after the record: it comes from its file.
+            _, _, on_disk = read_campaign_segments(self.data_dir)
+            segments = [s for s in on_disk if s.record.segment_id in noise_ids]
+        return noise_from_segments(segments, self.station.imu.rate_hz, record.duration_min * 60.0)
 
     def _finish(self) -> EngineResult:
         path = self.dir / "calibration.json"

@@ -47,6 +47,7 @@ from orchestrator.recorder import CHUNK_SIZE_BYTES
 from procedures.calibration import CALIBRATION_FORMAT, assemble_calibration, dumps_calibration
 from procedures.compensate import Compensator
 from procedures.fit import FitError, fit_point
+from procedures.noise import noise_from_segments
 from procedures.plan import build_plan
 from procedures.schema import Procedure
 from procedures.segment import Segment
@@ -79,11 +80,19 @@ def _validation_points(procedure: Procedure | None) -> set[int]:
     return {s.point for s in plan if s.kind == "fit" and s.validation and s.point is not None}
 
 
+def _noise_record_s(procedure: Procedure | None) -> float | None:
+    if procedure is None or procedure.noise_record is None:
+        return None
+    return procedure.noise_record.duration_min * 60.0
+
+
 def _points(segments: Sequence[Segment]) -> dict[int, list[Segment]]:
     """The fitted segments of each point, in recording (start-time) order, as the engine hands them over."""
     by_point: dict[int, list[Segment]] = defaultdict(list)
     for segment in segments:
-        if segment.record.point >= 0 and segment.record.kind in FITTED_KINDS:
+        # The long static record (Allan deviation) is not one of the point's fitted segments.
+        is_noise = segment.record.segment_id.endswith("/noise")
+        if segment.record.point >= 0 and segment.record.kind in FITTED_KINDS and not is_noise:
             by_point[segment.record.point].append(segment)
     return dict(sorted(by_point.items()))
 
@@ -142,6 +151,8 @@ def refit_directory(campaign_dir: Path) -> dict[str, Any]:
         except FitError as exc:
             raise UsageError(f"{data_dir}: point {index}: {exc}") from None
         fitted.append(result.to_json())
+    rate_text = metadata.get("station", {}).get("rate_hz")
+    rate_hz = float(rate_text) if rate_text else (station.imu.rate_hz if station is not None else 0.0)
     try:
         calibration = assemble_calibration(
             fitted,
@@ -153,7 +164,7 @@ def refit_directory(campaign_dir: Path) -> dict[str, Any]:
                 "end_ns": max(s.record.end_ns for s in segments),
             },
             software_version=software_version(),
-            noise=None,
+            noise=noise_from_segments(segments, rate_hz, _noise_record_s(procedure)),
             **assembler_kwargs(procedure, station),
         )
     except ValueError as exc:

@@ -13,6 +13,7 @@ change the units). The coefficients are ours:
 from __future__ import annotations
 
 import math
+from collections.abc import Sequence
 from dataclasses import dataclass
 from typing import Any
 
@@ -21,6 +22,7 @@ import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
 from procedures.earth import G0_MPS2
+from procedures.segment import ImuArrays, Segment
 
 FloatArray = NDArray[np.float64]
 
@@ -168,3 +170,30 @@ def analyse_noise(gyro_dps: ArrayLike, accel_g: ArrayLike, rate_hz: float) -> No
         record_s=float(gyro.shape[0] / rate_hz),
         rate_hz=float(rate_hz),
     )
+
+
+def static_record(segment: Segment, record_s: float | None, *, settle_s: float = 5.0) -> ImuArrays:
+    """The part of a long static segment to analyse: its last ``record_s`` seconds, or, when the
+    duration is not known (a refit without the procedure), everything ``settle_s`` after the table last
+    moved."""
+    imu = segment.imu
+    end_ns = segment.record.end_ns
+    if record_s is not None:
+        return imu.window(end_ns - round(record_s * 1e9), end_ns)
+    moving = np.flatnonzero(np.abs(segment.table.rate_dps) > 1e-3)
+    start_ns = segment.record.start_ns if moving.size == 0 else int(segment.table.t_ns[moving[-1]])
+    return imu.window(start_ns + round(settle_s * 1e9), end_ns)
+
+
+def noise_from_segments(
+    segments: Sequence[Segment], rate_hz: float, record_s: float | None = None
+) -> dict[str, Any] | None:
+    """The ``noise`` object of calibration.json from the campaign's long static record (the segment
+    whose id ends in ``/noise``), or None when the procedure recorded none."""
+    records = [s for s in segments if s.record.segment_id.endswith("/noise")]
+    if not records:
+        return None
+    samples = static_record(records[0], record_s)
+    if len(samples) < 100 * rate_hz:
+        return None
+    return analyse_noise(samples.gyro_dps, samples.accel_g, rate_hz).to_json()

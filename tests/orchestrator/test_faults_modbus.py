@@ -58,10 +58,11 @@ class Stopped:
 @pytest.fixture(scope="module")
 def lossy(tmp_path_factory: pytest.TempPathFactory) -> LabRun:
     # Every lost reply costs a real client timeout (the clock stands still meanwhile), so the 5 % loss
-    # lasts for a rate segment's worth of table traffic and a few minutes of chamber polls.
+    # lasts for a rate segment's worth of table traffic and several minutes of chamber polls (one
+    # every 10 s).
     late = LINK_TIMEOUT_S + 0.3
     chamber = LateReplies(4, late, at_s(1500.0), 2).drop_replies(
-        0.05, start_ns=at_s(1450.0), end_ns=at_s(1550.0)
+        0.05, start_ns=at_s(1450.0), end_ns=at_s(1850.0)
     )
     table = LateReplies(3, late, at_s(1700.0), 2).drop_replies(
         0.05, start_ns=at_s(1450.0), end_ns=at_s(1460.0)
