@@ -175,6 +175,11 @@ class SimLab:
         if clock_speed != 1.0:
             station["clock_speed"] = clock_speed
             station["table"].update(_realtime_watchdog(clock_speed))
+        elif isinstance(self.clock, VirtualClock):
+            # On the virtual clock the host cannot freeze while the table turns (time stands still with
+            # it), so the watchdog only needs to be armed; fewer heartbeats keep the dry-run's clock loop
+            # short (the frozen-host case is tested against fogcal simulate, in real time).
+            station["table"].update({"watchdog_timeout_s": 10.0, "heartbeat_period_s": 2.0})
         return station
 
     def station_yaml(self, **kwargs: Any) -> str:

@@ -16,7 +16,7 @@ import pytest
 
 from orchestrator.cli import EXIT_OK
 from orchestrator.simlab import run_dry_campaign
-from tests.orchestrator.campaigns import calibration, check_data_dir, reference_campaign, run_fogcal
+from tests.orchestrator.campaigns import calibration, check_data_dir, run_fogcal
 
 pytestmark = pytest.mark.slow
 
@@ -64,8 +64,11 @@ def assert_complete(directory: Path, points: int, poses: set[str]) -> dict[str, 
 
 
 @pytest.mark.timeout(1800)
-def test_quick_dry_run_is_accurate_and_reproducible(tmp_path_factory: pytest.TempPathFactory) -> None:
-    reference = reference_campaign(tmp_path_factory.getbasetemp(), "quick")
+def test_quick_dry_run_is_accurate_and_reproducible(
+    quick_dry_run: Path, tmp_path_factory: pytest.TempPathFactory
+) -> None:
+    # The session's shared `fogcal dry-run --procedure quick` (seed 1), through the CLI.
+    reference = quick_dry_run
     assert_complete(reference, 3, {"+X", "+Y", "+Z", "-Z"})
     assert_within_truth(reference)
     status = run_fogcal("status", reference, timeout_s=60)
