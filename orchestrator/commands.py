@@ -103,6 +103,9 @@ class DeviceSet:
     def retries(self) -> int:
         return sum(link.counters.retries for link in self.links)
 
+    def reconnects(self) -> int:
+        return sum(link.counters.reconnects for link in self.links)
+
     async def connect(self) -> None:
         d = self.devices
         await d.chamber.connect()
@@ -302,6 +305,7 @@ async def run_engine(
         station_sha256=campaign.station_sha256,
         software_version=software_version(),
         retries_counter=device_set.retries,
+        reconnects_counter=device_set.reconnects,
         on_step=on_step,
     )
     try:

@@ -162,6 +162,7 @@ class _Recording:
     rejected0: int = 0
     lost0: int = 0
     retries0: int = 0
+    reconnects0: int = 0
     failed: bool = False
 
 
@@ -183,6 +184,7 @@ class Engine:
         station_sha256: str,
         software_version: str,
         retries_counter: Callable[[], int] = lambda: 0,
+        reconnects_counter: Callable[[], int] = lambda: 0,
         record_raw: bool = True,
         on_step: Callable[[Step], None] | None = None,
     ) -> None:
@@ -200,6 +202,7 @@ class Engine:
         self.station_sha256 = station_sha256
         self.software_version = software_version
         self._retries_counter = retries_counter
+        self._reconnects_counter = reconnects_counter
         self._record_raw = record_raw
         self._on_step = on_step
         self._recording: _Recording | None = None
@@ -354,6 +357,7 @@ class Engine:
             rejected0=counters.rejected,
             lost0=counters.lost,
             retries0=self._retries_counter(),
+            reconnects0=self._reconnects_counter(),
         )
         self._recording = rec
         if announce:
@@ -391,6 +395,7 @@ class Engine:
             rejected=counters.rejected - rec.rejected0,
             lost=counters.lost - rec.lost0,
             retries=self._retries_counter() - rec.retries0,
+            reconnects=self._reconnects_counter() - rec.reconnects0,
         )
 
     def _end(self, rec: _Recording) -> tuple[SegmentRecord, Path]:

@@ -53,13 +53,13 @@ _INT = {"type": "integer"}
 _VEC3 = {"type": "array", "items": _NULLABLE_NUMBER, "minItems": 3, "maxItems": 3}
 
 
-def _object_schema(title: str, properties: dict[str, Any]) -> dict[str, Any]:
+def _object_schema(title: str, properties: dict[str, Any], optional: tuple[str, ...] = ()) -> dict[str, Any]:
     return {
         "$schema": "https://json-schema.org/draft/2020-12/schema",
         "title": title,
         "type": "object",
         "properties": properties,
-        "required": list(properties),
+        "required": [name for name in properties if name not in optional],
     }
 
 
@@ -139,7 +139,9 @@ CHANNELS: tuple[ChannelSpec, ...] = (
                 "rejected": _INT,
                 "lost": _INT,
                 "retries": _INT,
+                "reconnects": _INT,
             },
+            optional=("reconnects",),
         ),
     ),
     ChannelSpec(

@@ -1145,8 +1145,9 @@ def segment_rows(segments: Iterable[Mapping[str, Any]]) -> list[SegmentRow]:
     rows = []
     for s in sorted(segments, key=lambda s: (_count(s.get("start_ns")), str(s.get("segment_id")))):
         frames, rejected, lost = _count(s.get("frames")), _count(s.get("rejected")), _count(s.get("lost"))
-        expected = frames + rejected + lost
-        loss = (rejected + lost) / expected if expected else 0.0
+        # A frame rejected by its checksum also leaves a gap in the sequence: it is counted in lost.
+        expected = frames + lost
+        loss = lost / expected if expected else 0.0
         rate = s.get("commanded_rate_dps")
         reconnects = s.get("reconnects")
         rows.append(

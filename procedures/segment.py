@@ -43,6 +43,8 @@ class SegmentRecord:
     rejected: int = 0
     lost: int = 0
     retries: int = 0
+    # Not in DESIGN §7's list: an addition (optional for readers) for the report's data integrity.
+    reconnects: int = 0
 
     def to_json(self) -> dict[str, Any]:
         return {
@@ -59,6 +61,7 @@ class SegmentRecord:
             "rejected": self.rejected,
             "lost": self.lost,
             "retries": self.retries,
+            "reconnects": self.reconnects,
         }
 
     @classmethod
@@ -81,6 +84,7 @@ class SegmentRecord:
             rejected=int(obj.get("rejected", 0)),
             lost=int(obj.get("lost", 0)),
             retries=int(obj.get("retries", 0)),
+            reconnects=int(obj.get("reconnects", 0)),
         )
 
 
