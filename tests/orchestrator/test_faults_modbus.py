@@ -65,7 +65,7 @@ def lossy(tmp_path_factory: pytest.TempPathFactory) -> LabRun:
         0.05, start_ns=at_s(1450.0), end_ns=at_s(1850.0)
     )
     table = LateReplies(3, late, at_s(1700.0), 2).drop_replies(
-        0.05, start_ns=at_s(1450.0), end_ns=at_s(1460.0)
+        0.05, start_ns=at_s(1450.0), end_ns=at_s(1475.0)
     )
     run, _, _ = run_campaign(
         tmp_path_factory.mktemp("lossy") / "campaign", LabFaults(chamber=chamber, table=table)
