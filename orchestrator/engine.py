@@ -45,6 +45,7 @@ from orchestrator.recorder import (
     PART_SUFFIX,
     RecorderError,
     SegmentWriter,
+    fsync_dir,
     move_aside,
     segment_path,
 )
@@ -1003,8 +1004,4 @@ def write_atomic(path: Path, text: str) -> None:
         f.flush()
         os.fsync(f.fileno())
     os.replace(tmp, path)
-    fd = os.open(path.parent, os.O_RDONLY)
-    try:
-        os.fsync(fd)
-    finally:
-        os.close(fd)
+    fsync_dir(path.parent)
