@@ -17,10 +17,11 @@ simulator both read the same file, so each register fact lives in one place.
 
 from __future__ import annotations
 
+import functools
 import itertools
 import math
 import struct
-from collections.abc import Mapping, Sequence
+from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Literal, TypeVar
@@ -308,22 +309,26 @@ def _reject_overlaps(fields: Mapping[str, RegisterField], source: str, lines: Ma
                 )
 
 
+@functools.cache
+def _codec(type_name: str, byte_order: Order, word_order: Order) -> tuple[struct.Struct, struct.Struct, bool]:
+    """The value's big-endian struct, its bytes as 16-bit words in the field's byte order, and whether
+    the words go on the wire in reverse (little word order): polled at 10 Hz all campaign long."""
+    code, count = _LAYOUT[type_name]
+    words = struct.Struct(("<" if byte_order == "little" else ">") + "H" * count)
+    return struct.Struct(">" + code), words, word_order == "little" and count > 1
+
+
 def _to_registers(raw: bytes, field: RegisterField) -> list[int]:
-    words = [raw[i : i + 2] for i in range(0, len(raw), 2)]
-    if field.byte_order == "little":
-        words = [w[::-1] for w in words]
-    if field.word_order == "little":
-        words.reverse()
-    return [int.from_bytes(w, "big") for w in words]
+    _, words, reverse = _codec(field.type, field.byte_order, field.word_order)
+    registers = list(words.unpack(raw))
+    if reverse:
+        registers.reverse()
+    return registers
 
 
 def _from_registers(registers: Sequence[int], field: RegisterField) -> bytes:
-    words = [int(r).to_bytes(2, "big") for r in registers]
-    if field.word_order == "little":
-        words.reverse()
-    if field.byte_order == "little":
-        words = [w[::-1] for w in words]
-    return b"".join(words)
+    _, words, reverse = _codec(field.type, field.byte_order, field.word_order)
+    return words.pack(*(reversed(registers) if reverse else registers))
 
 
 def raw_value(field: RegisterField, value: float | int | str) -> int | float:
@@ -358,9 +363,8 @@ def raw_value(field: RegisterField, value: float | int | str) -> int | float:
 def encode_field(field: RegisterField, value: float | int | str) -> list[int]:
     """Registers (in wire order) that write ``value`` to ``field``; ValueError if out of range or unknown."""
     raw = raw_value(field, value)
-    code = _LAYOUT[field.type][0]
     try:
-        packed = struct.pack(">" + code, raw)
+        packed = _codec(field.type, field.byte_order, field.word_order)[0].pack(raw)
     except (struct.error, OverflowError):
         raise ValueError(f"{field.name}: {value!r} does not fit a {field.type}") from None
     return _to_registers(packed, field)
@@ -370,10 +374,12 @@ def decode_raw(field: RegisterField, registers: Sequence[int]) -> int | float:
     """The raw number in ``registers`` (no scale, no enum lookup)."""
     if len(registers) != field.count:
         raise ValueError(f"{field.name}: expected {field.count} registers, got {len(registers)}")
-    for register in registers:
-        if not 0 <= register <= 0xFFFF:
-            raise ValueError(f"{field.name}: register value {register} is not 16-bit")
-    (raw,) = struct.unpack(">" + _LAYOUT[field.type][0], _from_registers(registers, field))
+    try:
+        data = _from_registers(registers, field)
+    except struct.error:
+        bad = next(r for r in registers if not (isinstance(r, int) and 0 <= r <= 0xFFFF))
+        raise ValueError(f"{field.name}: register value {bad} is not 16-bit") from None
+    (raw,) = _codec(field.type, field.byte_order, field.word_order)[0].unpack(data)
     return raw
 
 
@@ -412,3 +418,108 @@ def _scale(raw: float, scale: float) -> float:
 def _unscale(value: float, scale: float) -> float:
     divisor = _decimal_divisor(scale)
     return value * divisor if divisor else value / scale
+
+
+class RegisterBlock:
+    """Fields read or written together in one request (``count`` registers from ``address``), coded by
+    one struct call each way: the rate table's snapshot is decoded at 10 Hz all campaign long.
+
+    Decodes and encodes exactly as :func:`decode_field` / :func:`encode_field` field by field; registers
+    between the fields are ignored on decode and zero on encode.
+    """
+
+    def __init__(self, fields: Sequence[RegisterField], address: int, count: int) -> None:
+        self.fields = tuple(sorted(fields, key=lambda f: f.address))
+        self.address = address
+        self.count = count
+        if any(f.address < address or f.end > address + count for f in self.fields):
+            raise ValueError("every field of a register block must lie inside it")
+        if any(a.end > b.address for a, b in itertools.pairwise(self.fields)):
+            raise ValueError("the fields of a register block must not overlap")
+        byte_orders = {f.byte_order for f in self.fields}
+        # One byte order for the block's words; a mixed block is coded field by field.
+        self._struct: struct.Struct | None = None
+        if len(byte_orders) <= 1:
+            words_format = ("<" if byte_orders == {"little"} else ">") + "H" * count
+            self._words = struct.Struct(words_format)
+            codes: list[str] = []
+            order = list(range(count))
+            position = address
+            for f in self.fields:
+                codes.append(f"{2 * (f.address - position)}x" if f.address > position else "")
+                codes.append(_LAYOUT[f.type][0])
+                if f.word_order == "little" and f.count > 1:
+                    start = f.address - address
+                    order[start : start + f.count] = reversed(order[start : start + f.count])
+                position = f.end
+            codes.append(f"{2 * (address + count - position)}x" if address + count > position else "")
+            self._struct = struct.Struct(">" + "".join(codes))
+            self._order = None if order == list(range(count)) else order
+        self._decoders = [_raw_decoder(f) for f in self.fields]
+
+    def decode(self, registers: Sequence[int]) -> dict[str, float | int | str]:
+        """The engineering value of every field from the block's ``count`` registers (ValueError on a
+        wrong count, a register beyond 16 bits, or an enum value outside its table)."""
+        if len(registers) != self.count:
+            raise ValueError(f"register block at {self.address}: expected {self.count} registers")
+        if self._struct is None:
+            return {
+                f.name: decode_field(f, registers[f.address - self.address : f.end - self.address])
+                for f in self.fields
+            }
+        wire = registers if self._order is None else [registers[i] for i in self._order]
+        try:
+            data = self._words.pack(*wire)
+        except struct.error:
+            bad = next(r for r in registers if not (isinstance(r, int) and 0 <= r <= 0xFFFF))
+            raise ValueError(f"register block at {self.address}: value {bad} is not 16-bit") from None
+        raws = self._struct.unpack(data)
+        return {f.name: decode(raw) for f, decode, raw in zip(self.fields, self._decoders, raws, strict=True)}
+
+    def encode(self, values: Mapping[str, float | int | str]) -> list[int]:
+        """The block's registers (wire order) for ``values`` (ValueError as encode_field); a field
+        without a value is raw 0."""
+        if self._struct is None:
+            registers = [0] * self.count
+            for f in self.fields:
+                if f.name in values:
+                    span = slice(f.address - self.address, f.end - self.address)
+                    registers[span] = encode_field(f, values[f.name])
+            return registers
+        raws = [raw_value(f, values[f.name]) if f.name in values else 0 for f in self.fields]
+        try:
+            data = self._struct.pack(*raws)
+        except (struct.error, OverflowError):
+            for f in self.fields:
+                if f.name in values:
+                    encode_field(f, values[f.name])
+            raise ValueError(f"register block at {self.address}: a value does not fit its field") from None
+        words = self._words.unpack(data)
+        if self._order is None:
+            return list(words)
+        registers = [0] * self.count
+        for position, source in enumerate(self._order):
+            registers[source] = words[position]
+        return registers
+
+
+def _raw_decoder(field: RegisterField) -> Callable[[Any], float | int | str]:
+    """raw number → engineering value of ``field``, as :func:`decode_field` does after the unpack."""
+    if field.type == "enum":
+        assert field.enum is not None
+        names = {value: name for name, value in field.enum.items()}
+
+        def enum_name(raw: Any) -> str:
+            try:
+                return names[raw]
+            except KeyError:
+                raise ValueError(f"{field.name}: raw value {raw} is not in its enum table") from None
+
+        return enum_name
+    if field.type == "bits" or (field.type not in ("f32", "f64") and field.scale == 1.0):
+        return int
+    scale = field.scale
+    divisor = _decimal_divisor(scale)
+    if divisor:
+        return lambda raw: raw / divisor
+    return lambda raw: raw * scale

@@ -28,7 +28,7 @@ from pydantic import Field
 from drivers.clock import Clock, Timer
 from drivers.config import ConfigError, StrictModel, format_field, line_of
 from drivers.modbus import ModbusError, ModbusLink
-from drivers.regmap import RegisterField, RegisterMap, decode_field, encode_field
+from drivers.regmap import RegisterBlock, RegisterField, RegisterMap, encode_field
 
 log = logging.getLogger(__name__)
 
@@ -218,14 +218,12 @@ class TableMap:
 
     def decode_snapshot(self, registers: list[int]) -> dict[str, Any]:
         """Decoded snapshot fields from the registers of one read of the snapshot block."""
-        return {f.name: decode_field(f, registers[lo:hi]) for f, lo, hi in self._snapshot_slices}
+        return self.snapshot_block.decode(registers)
 
     @functools.cached_property
-    def _snapshot_slices(self) -> list[tuple[RegisterField, int, int]]:
-        """Each snapshot field with its register span within one read of the snapshot block (the map is
-        decoded at 10 Hz for a whole campaign)."""
-        base = self.snapshot_address
-        return [(f, f.address - base, f.end - base) for f in self.snapshot]
+    def snapshot_block(self) -> RegisterBlock:
+        """The snapshot's fields as one block (decoded at 10 Hz for a whole campaign)."""
+        return RegisterBlock(self.snapshot, self.snapshot_address, self.snapshot_count)
 
     def canonical_status(self, device_status: int) -> int:
         """The device's status word translated bit by bit (by name) into :class:`TableStatus`."""

@@ -14,6 +14,7 @@ from hypothesis import strategies as st
 from drivers.chamber import chamber_fields
 from drivers.config import ConfigError
 from drivers.regmap import (
+    RegisterBlock,
     RegisterField,
     builtin_profiles,
     decode_field,
@@ -235,3 +236,87 @@ def test_chamber_role_errors_name_line_and_field(text: str, line: int, field_nam
         chamber_fields(parse_register_map(text, name="c.yaml"))
     assert (caught.value.line, caught.value.field) == (line, field_name)
     assert message in caught.value.message
+
+
+BLOCK_MAP = parse_register_map(
+    """\
+name: block_test
+fields:
+  flags: {address: 0, type: bits}
+  mode: {address: 1, type: enum, enum: {IDLE: 0, RUN: 1, HOLD: 7}}
+  temp: {address: 2, type: i16, scale: 0.1}
+  speed: {address: 3, type: f32, word_order: little}
+  angle: {address: 7, type: f64, word_order: big}
+  count: {address: 11, type: u64, word_order: little}
+  tiny: {address: 15, type: u32, scale: 0.001}
+""",
+    name="block_test.yaml",
+)
+
+
+def _block(byte_order: str = "big") -> RegisterBlock:
+    fields = [replace(f, byte_order=byte_order) for f in BLOCK_MAP.fields.values()]  # type: ignore[arg-type]
+    return RegisterBlock(fields, 0, 17)
+
+
+def _per_field_decode(block: RegisterBlock, registers: list[int]) -> dict[str, object]:
+    return {f.name: decode_field(f, registers[f.address : f.end]) for f in block.fields}
+
+
+@given(st.lists(st.integers(0, 0xFFFF), min_size=17, max_size=17), st.sampled_from(["big", "little"]))
+def test_a_register_block_decodes_as_its_fields_do(registers: list[int], byte_order: str) -> None:
+    block = _block(byte_order)
+    try:
+        expected: dict[str, object] | None = _per_field_decode(block, registers)
+    except ValueError:
+        expected = None
+    if expected is None:
+        with pytest.raises(ValueError):
+            block.decode(registers)
+        return
+    got = block.decode(registers)
+    assert got.keys() == expected.keys()
+    for name, value in expected.items():
+        assert got[name] == value or (math.isnan(got[name]) and math.isnan(value))  # type: ignore[arg-type]
+
+
+@given(
+    st.integers(0, 0xFFFF),
+    st.sampled_from(["IDLE", "RUN", "HOLD"]),
+    st.integers(-3276, 3276).map(lambda t: t / 10),
+    st.floats(-1e6, 1e6, width=32),
+    st.floats(-1e9, 1e9),
+    st.integers(0, 2**64 - 1),
+    st.integers(0, 4_000_000).map(lambda t: t / 1000),
+    st.sampled_from(["big", "little"]),
+)
+def test_a_register_block_encodes_as_its_fields_do(
+    flags: int, mode: str, temp: float, speed: float, angle: float, count: int, tiny: float, byte_order: str
+) -> None:
+    block = _block(byte_order)
+    values = {"flags": flags, "mode": mode, "temp": temp, "speed": speed, "angle": angle, "count": count}
+    values["tiny"] = tiny
+    registers = block.encode(values)
+    expected = [0] * 17
+    for f in block.fields:
+        expected[f.address : f.end] = encode_field(f, values[f.name])
+    assert registers == expected
+    assert block.decode(registers) == _per_field_decode(block, registers)
+
+
+def test_a_register_block_refuses_what_its_fields_refuse() -> None:
+    block = _block()
+    good = {"flags": 0, "mode": "IDLE", "temp": 0.0, "speed": 0.0, "angle": 0.0, "count": 0, "tiny": 0.0}
+    with pytest.raises(ValueError, match="mode"):
+        block.encode({**good, "mode": "FLY"})
+    with pytest.raises(ValueError, match="tiny"):
+        block.encode({**good, "tiny": -1.0})
+    with pytest.raises(ValueError, match="16-bit"):
+        block.decode([0x10000] + [0] * 16)
+    with pytest.raises(ValueError, match="expected 17"):
+        block.decode([0] * 16)
+    mixed = [replace(f, byte_order="little") if f.name == "temp" else f for f in BLOCK_MAP.fields.values()]
+    registers = block.encode(good)
+    assert RegisterBlock(mixed, 0, 17).decode(registers) == _per_field_decode(
+        RegisterBlock(mixed, 0, 17), registers
+    )
