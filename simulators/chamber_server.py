@@ -1,4 +1,4 @@
-"""The simulated chamber controller: a pymodbus ``SimDevice`` backed by the simulated world.
+"""The simulated chamber controller, backed by the simulated world.
 
 The register layout comes from the same chamber profile the driver reads (``watlow_f4t`` by default),
 so every address, type, word order, scale and enum is stated once. Reads of the process value come from
@@ -22,12 +22,13 @@ from typing import Any, Protocol
 
 from pymodbus import FramerType
 from pymodbus.constants import ExcCodes
-from pymodbus.server import ModbusSerialServer, ModbusTcpServer
+from pymodbus.server import ModbusSerialServer
 from pymodbus.simulator import DataType, SimData, SimDevice
 
 from drivers.chamber import ChamberFields, chamber_fields
 from drivers.regmap import RegisterField, RegisterMap, decode_field, encode_field, load_register_map
 from simulators.faults import FaultPlan, ModbusFaultInjector
+from simulators.modbus_tcp import ModbusTcpDeviceServer, Table
 
 HOLDING_FUNCTIONS = (3, 6, 16)
 
@@ -47,7 +48,11 @@ class _NowClock(Protocol):
 
 
 class ChamberServer:
-    """A simulated chamber controller speaking a chamber profile over Modbus TCP and/or RTU."""
+    """A simulated chamber controller speaking a chamber profile over Modbus TCP and/or RTU (the
+    register device of :class:`~simulators.modbus_tcp.ModbusTcpDeviceServer`; pymodbus serves RTU)."""
+
+    # FC4 is understood, but the profile has no input registers: exception 2, as the real controller.
+    function_codes = frozenset((*HOLDING_FUNCTIONS, 4))
 
     def __init__(
         self,
@@ -64,10 +69,13 @@ class ChamberServer:
         self.roles: ChamberFields = chamber_fields(self.regmap)
         self.unit_id = unit_id
         self.injector = ModbusFaultInjector(faults, clock)
-        self._tcp: ModbusTcpServer | None = None
+        self._tcp: ModbusTcpDeviceServer | None = None
         self._rtu: ModbusSerialServer | None = None
         self._pump: _PtyPump | None = None
         self._touched: dict[tuple[int, int], list[RegisterField]] = {}
+        holding = [f for f in self.regmap.fields.values() if f.table == "holding"]
+        self._readable = frozenset(a for f in holding for a in range(f.address, f.end))
+        self._writable = frozenset(a for f in holding if f.writable for a in range(f.address, f.end))
         self._latch: tuple[tuple[int, int], dict[str, float | int | str], dict[str, list[int]]] | None = None
 
     @property
@@ -82,14 +90,10 @@ class ChamberServer:
         """Listen on ``host:port`` (0 picks a free port); return the bound port."""
         if self._tcp is not None:
             raise RuntimeError("the TCP server is already running")
-        server = ModbusTcpServer(
-            self._device(), address=(host, port), trace_packet=self.injector.trace_packet
-        )
-        await server.serve_forever(background=True)
+        server = ModbusTcpDeviceServer(self, self.injector, unit_id=self.unit_id)
+        bound = await server.start(host, port)
         self._tcp = server
-        self.injector.attach_tcp(server)
-        sockets = server.transport.sockets  # type: ignore[attr-defined]
-        return int(sockets[0].getsockname()[1])
+        return bound
 
     async def start_rtu(self, *, baudrate: int = 19200) -> str:
         """Serve Modbus RTU on a pty; return the path the client opens (8N1; ptys ignore the baud rate)."""
@@ -117,8 +121,7 @@ class ChamberServer:
     async def stop(self) -> None:
         """Stop this instance's servers (never the pymodbus class-level singletons)."""
         if self._tcp is not None:
-            self.injector.detach(self._tcp)
-            await self._tcp.shutdown()
+            await self._tcp.stop()
             self._tcp = None
         if self._rtu is not None:
             await self._rtu.shutdown()
@@ -142,10 +145,41 @@ class ChamberServer:
                 holding or placeholder,
                 inputs or placeholder,
             ),
-            action=self._action,
+            action=self._rtu_action,
         )
 
-    async def _action(
+    def read_registers(self, table: Table, address: int, count: int) -> list[int] | ExcCodes:
+        if table != "holding" or not all(a in self._readable for a in range(address, address + count)):
+            return ExcCodes.ILLEGAL_ADDRESS
+        values, encoded = self._latched(self.clock.now_ns())
+        registers = [0] * count
+        for field in self._touched_fields(address, count):
+            if field.name not in values:
+                continue
+            words = encoded.get(field.name)
+            if words is None:
+                words = encoded[field.name] = encode_field(field, values[field.name])
+            for i, word in enumerate(words):
+                if 0 <= field.address + i - address < count:
+                    registers[field.address + i - address] = word
+        return registers
+
+    def write_registers(self, address: int, values: list[int]) -> ExcCodes | None:
+        if not all(a in self._writable for a in range(address, address + len(values))):
+            return ExcCodes.ILLEGAL_ADDRESS
+        return self._write(self.clock.now_ns(), address, values, self._touched_fields(address, len(values)))
+
+    def _touched_fields(self, address: int, count: int) -> list[RegisterField]:
+        touched = self._touched.get((address, count))
+        if touched is None:
+            touched = self._touched[(address, count)] = [
+                f
+                for f in self.regmap.fields.values()
+                if f.table == "holding" and f.address < address + count and f.end > address
+            ]
+        return touched
+
+    async def _rtu_action(
         self,
         function_code: int,
         start_address: int,
@@ -154,32 +188,21 @@ class ChamberServer:
         registers: list[int],
         set_values: list[int] | list[bool] | None,
     ) -> ExcCodes | None:
-        if function_code not in HOLDING_FUNCTIONS:
+        if function_code not in self.function_codes:
             return ExcCodes.ILLEGAL_FUNCTION
         # pymodbus reads the register back after an FC6 write to build the echo: one request, one decision.
         if not (function_code == 6 and set_values is None):
             refused = await self.injector.gate(function_code)
             if refused is not None:
                 return refused
-        touched = self._touched.get((address, count))
-        if touched is None:
-            touched = self._touched[(address, count)] = [
-                f
-                for f in self.regmap.fields.values()
-                if f.table == "holding" and f.address < address + count and f.end > address
-            ]
-        t_ns = self.clock.now_ns()
-        if set_values is None:
-            values, encoded = self._latched(t_ns)
-            for field in touched:
-                if field.name in values:
-                    offset = field.address - start_address
-                    words = encoded.get(field.name)
-                    if words is None:
-                        words = encoded[field.name] = encode_field(field, values[field.name])
-                    registers[offset : offset + field.count] = words
-            return None
-        return self._write(t_ns, address, [int(v) for v in set_values], touched)
+        if set_values is not None:
+            return self.write_registers(address, [int(v) for v in set_values])
+        result = self.read_registers("input" if function_code == 4 else "holding", address, count)
+        if isinstance(result, ExcCodes):
+            return result
+        offset = address - start_address
+        registers[offset : offset + count] = result
+        return None
 
     def _latched(self, t_ns: int) -> tuple[dict[str, float | int | str], dict[str, list[int]]]:
         """The values at ``t_ns`` and their encodings so far, shared by the requests of one poll (a

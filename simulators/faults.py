@@ -5,17 +5,15 @@ the virtual clock of a dry-run and a real clock alike): replies dropped at rando
 delayed, exception replies, the link cut for an interval, or the device going silent for good. The test
 or dry-run builds the plan and may change it while the server runs.
 
-:class:`ModbusFaultInjector` applies a plan to a pymodbus server built on ``SimDevice``: the device's
-``action`` calls :meth:`ModbusFaultInjector.gate` first, and the server is constructed with
-``trace_packet=injector.trace_packet`` so that replies can be suppressed (pymodbus has no other hook
-that can drop a reply).
+:class:`ModbusFaultInjector` applies a plan to a server: per request it decides (seeded) what happens,
+and it can cut every attached server's connections.
 """
 
 from __future__ import annotations
 
 import asyncio
 import random
-from collections.abc import Collection
+from collections.abc import Callable, Collection
 from dataclasses import dataclass, field
 from typing import Literal, Protocol
 
@@ -178,31 +176,66 @@ def _applies(functions: frozenset[int] | None, function_code: int | None) -> boo
     return functions is None or function_code in functions
 
 
+_ANSWER = FaultDecision()
+
+
 class ModbusFaultInjector:
-    """Applies a :class:`FaultPlan` (or none) to pymodbus servers built on ``SimDevice``."""
+    """Applies a :class:`FaultPlan` (or none) to the simulated devices' servers: our Modbus TCP server
+    (:mod:`simulators.modbus_tcp`) asks :meth:`decide` per request; a pymodbus server built on
+    ``SimDevice`` (the chamber's RTU link) calls :meth:`gate` in its action and is constructed with
+    ``trace_packet=injector.trace_packet``."""
 
     def __init__(self, plan: FaultPlan | None, clock: _NowClock) -> None:
         self.plan = plan
         self._clock = clock
         self._suppress_next_reply = False
-        self._tcp_servers: list[ModbusTcpServer] = []
+        self._closers: list[Callable[[], None]] = []
+        self._tcp_servers: dict[int, Callable[[], None]] = {}
+
+    def decide(self, function_code: int | None = None) -> FaultDecision:
+        """The fate of one request arriving now (call once per request: random faults draw from the
+        plan's seeded stream)."""
+        if self.plan is None:
+            return _ANSWER
+        return self.plan.decide(self._clock.now_ns(), function_code)
+
+    def silent_now(self) -> bool:
+        """True while the device sends nothing (muted or disconnected): checked again at reply time."""
+        return self.plan is not None and self.plan.silent_at(self._clock.now_ns())
+
+    def add_closer(self, close_connections: Callable[[], None]) -> None:
+        """Let disconnect windows cut a server's client connections."""
+        self._closers.append(close_connections)
+
+    def remove_closer(self, close_connections: Callable[[], None]) -> None:
+        if close_connections in self._closers:
+            self._closers.remove(close_connections)
+
+    def close_connections(self) -> None:
+        for close in list(self._closers):
+            close()
 
     def attach_tcp(self, server: ModbusTcpServer) -> None:
-        """Let disconnect windows close this server's client connections."""
-        self._tcp_servers.append(server)
+        """Let disconnect windows close a pymodbus server's client connections."""
+
+        def close() -> None:
+            for connection in list(server.active_connections.values()):
+                connection.close()
+
+        self._tcp_servers[id(server)] = close
+        self.add_closer(close)
 
     def detach(self, server: ModbusTcpServer) -> None:
-        if server in self._tcp_servers:
-            self._tcp_servers.remove(server)
+        close = self._tcp_servers.pop(id(server), None)
+        if close is not None:
+            self.remove_closer(close)
 
     async def gate(self, function_code: int | None = None) -> ExcCodes | None:
-        """Call first in the device ``action``; a returned code must be returned by the action.
+        """Call first in a pymodbus device ``action``; a returned code must be returned by the action.
 
         ``None`` means carry the request out (its reply may still be dropped).
         """
-        if self.plan is None:
-            return None
-        decision = self.plan.decide(self._clock.now_ns(), function_code)
+        decision = self.decide(function_code)
         if decision.delay_s > 0:
             await asyncio.sleep(decision.delay_s)
         if decision.outcome == "exception":
@@ -214,7 +247,7 @@ class ModbusFaultInjector:
             # Not carried out; the failure code never leaves the device because the reply is suppressed.
             self._suppress_next_reply = True
             if decision.outcome == "disconnect":
-                asyncio.get_running_loop().call_soon(self._close_connections)
+                asyncio.get_running_loop().call_soon(self.close_connections)
             return ExcCodes.DEVICE_FAILURE
         return None
 
@@ -222,14 +255,7 @@ class ModbusFaultInjector:
         """pymodbus ``trace_packet`` hook: an empty result sends nothing."""
         if not sending:
             return data
-        suppress = self._suppress_next_reply or (
-            self.plan is not None and self.plan.silent_at(self._clock.now_ns())
-        )
+        suppress = self._suppress_next_reply or self.silent_now()
         # The action and the send run without an await between them, so the flag belongs to this reply.
         self._suppress_next_reply = False
         return b"" if suppress else data
-
-    def _close_connections(self) -> None:
-        for server in self._tcp_servers:
-            for connection in list(server.active_connections.values()):
-                connection.close()

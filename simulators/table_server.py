@@ -1,8 +1,8 @@
 """The simulated rate table: the fogcal Modbus map (``drivers/profiles/table``) served over real Modbus TCP.
 
-Built on a pymodbus ``SimDevice`` whose async ``action`` computes every reply (subclassed datastores are
-copied once at server start in pymodbus 3.16 and never called). The register layout, types and limits
-come from the same YAML map the driver reads. Commands act on the :class:`~simulators.world.World` at
+Served by :class:`~simulators.modbus_tcp.ModbusTcpDeviceServer`; this class is its register device. The
+register layout, types and limits come from the same YAML map the driver reads; an address outside the
+map gets exception 2. Commands act on the :class:`~simulators.world.World` at
 ``clock.now_ns()``; reads are ``world.table_state`` at that instant, so one read is one latched snapshot.
 
 Controller behaviour (documented for hosts in ``drivers/TABLE_MAP.md``): a command is carried out only
@@ -18,16 +18,22 @@ tick (``tick_s``).
 from __future__ import annotations
 
 from dataclasses import dataclass, field
-from typing import TYPE_CHECKING, cast
+from typing import TYPE_CHECKING
 
 from pymodbus.constants import ExcCodes
-from pymodbus.server import ModbusTcpServer
-from pymodbus.simulator import DataType, SimData, SimDevice
 
 from drivers.clock import Clock, Timer, VirtualClock
-from drivers.regmap import RegisterField, decode_field, encode_field, load_register_map, raw_value
+from drivers.regmap import (
+    RegisterBlock,
+    RegisterField,
+    decode_field,
+    encode_field,
+    load_register_map,
+    raw_value,
+)
 from drivers.table import TableFault, TableMap, table_map
 from simulators.faults import FaultPlan, ModbusFaultInjector
+from simulators.modbus_tcp import ModbusTcpDeviceServer, Table
 
 if TYPE_CHECKING:
     from simulators.world import World
@@ -47,6 +53,8 @@ class CommandRecord:
 
 class TableServer:
     """Simulated single-axis rate table on Modbus TCP (unit ``unit_id``), backed by ``world``."""
+
+    function_codes = frozenset({3, 4, 6, 16, 23})
 
     def __init__(
         self,
@@ -77,8 +85,11 @@ class TableServer:
         self._holding_fields = sorted(holding, key=lambda f: f.address)
         self._holding = [0] * max(f.end for f in holding)
         inputs = [f for f in self.map.regmap.fields.values() if f.table == "input"]
-        self._input_fields = [(f, f.address, f.end) for f in inputs]
-        self._input_size = max(f.end for f in inputs)
+        self._valid_holding = frozenset(a for f in holding for a in range(f.address, f.end))
+        self._valid_input = frozenset(a for f in inputs for a in range(f.address, f.end))
+        # The input table from address 0, one struct call per poll; a field of the map this controller
+        # has no value for reads 0.
+        self._input_block = RegisterBlock(inputs, 0, max(f.end for f in inputs))
         self._enabled = False
         self._mode = "IDLE"
         self._ack = 0
@@ -86,7 +97,7 @@ class TableServer:
         self._watchdog_tripped = False
         self._estop_pressed = False
         self._last_heartbeat_ns = self.boot_ns
-        self._server: ModbusTcpServer | None = None
+        self._server: ModbusTcpDeviceServer | None = None
         self._ticker: Timer | None = None
 
     @property
@@ -114,17 +125,13 @@ class TableServer:
         """Serve on ``host:port`` (0 picks a free port); returns the bound port."""
         if self._server is not None:
             raise RuntimeError("table server already started")
-        self._server = ModbusTcpServer(
-            self._device(), address=(host, port), trace_packet=self.injector.trace_packet
-        )
-        await self._server.serve_forever(background=True)
-        self.injector.attach_tcp(self._server)
+        self._server = ModbusTcpDeviceServer(self, self.injector, unit_id=self.unit_id)
+        port = await self._server.start(host, port)
         if isinstance(self.clock, VirtualClock):
             self.clock.add_advance_hook(self._on_advance)
         else:
             self._ticker = self.clock.every(self.tick_s, self._on_tick, name="table controller tick")
-        sockets = self._server.transport.sockets  # type: ignore[attr-defined]
-        return int(sockets[0].getsockname()[1])
+        return port
 
     async def stop(self) -> None:
         if self._server is None:
@@ -134,22 +141,8 @@ class TableServer:
             self._ticker = None
         if isinstance(self.clock, VirtualClock):
             self.clock.remove_advance_hook(self._on_advance)
-        self.injector.detach(self._server)
-        await self._server.shutdown()
+        await self._server.stop()
         self._server = None
-
-    def _device(self) -> SimDevice:
-        def block(table: str) -> list[SimData]:
-            fields = sorted(
-                (f for f in self.map.regmap.fields.values() if f.table == table), key=lambda f: f.address
-            )
-            return [SimData(f.address, count=f.count, values=0, datatype=DataType.REGISTERS) for f in fields]
-
-        # Coils and discrete inputs must not be empty lists; the action refuses their function codes.
-        bits = [SimData(0, values=False, datatype=DataType.BITS)]
-        return SimDevice(
-            id=self.unit_id, simdata=(bits, bits, block("holding"), block("input")), action=self._action
-        )
 
     # -- fault injection --------------------------------------------------------------------------------
 
@@ -207,37 +200,22 @@ class TableServer:
 
     # -- Modbus ---------------------------------------------------------------------------------------
 
-    async def _action(
-        self,
-        function_code: int,
-        start_address: int,
-        address: int,
-        count: int,
-        registers: list[int],
-        set_values: list[int] | list[bool] | None,
-    ) -> ExcCodes | None:
-        if function_code in (1, 2, 5, 15):
-            return ExcCodes.ILLEGAL_FUNCTION
-        # FC6 and FC23 read back after writing: one request, one fault decision.
-        if not (function_code in (6, 23) and set_values is None):
-            refused = await self.injector.gate(function_code)
-            if refused is not None:
-                return refused
+    def read_registers(self, table: Table, address: int, count: int) -> list[int] | ExcCodes:
+        valid = self._valid_input if table == "input" else self._valid_holding
+        if not all(a in valid for a in range(address, address + count)):
+            return ExcCodes.ILLEGAL_ADDRESS
         t_ns = self.clock.now_ns()
         self._check_watchdog(t_ns)
-        offset = address - start_address
-        if function_code == 4:
-            snapshot = self._input_registers(t_ns)
-            registers[offset : offset + count] = snapshot[address : address + count]
-            return None
-        if set_values is not None:
-            refused = self._write(t_ns, address, [int(v) for v in set_values])
-            if refused is not None:
-                return refused
-            # The stored values are the final ones: the command word clears itself.
-            cast(list[int], set_values)[:] = self._holding[address : address + count]
-        registers[offset : offset + count] = self._holding[address : address + count]
-        return None
+        if table == "input":
+            return self._input_registers(t_ns)[address : address + count]
+        return self._holding[address : address + count]
+
+    def write_registers(self, address: int, values: list[int]) -> ExcCodes | None:
+        if not all(a in self._valid_holding for a in range(address, address + len(values))):
+            return ExcCodes.ILLEGAL_ADDRESS
+        t_ns = self.clock.now_ns()
+        self._check_watchdog(t_ns)
+        return self._write(t_ns, address, values)
 
     def _write(self, t_ns: int, address: int, values: list[int]) -> ExcCodes | None:
         end = address + len(values)
@@ -415,8 +393,4 @@ class TableServer:
             "max_rate_dps": self.max_rate_dps,
             "max_accel_dps2": self.max_accel_dps2,
         }
-        image = [0] * self._input_size
-        for f, start, end in self._input_fields:
-            if f.name in values:
-                image[start:end] = encode_field(f, values[f.name])
-        return image
+        return self._input_block.encode(values)
