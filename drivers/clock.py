@@ -12,12 +12,15 @@ The virtual clock is a small discrete-event loop. ``sleep`` advances time in ste
 up to the new time, and the IMU reader is waited for until it has read every frame up to it) and then the
 periodic tasks that fall due (table and chamber polls, the watchdog heartbeat). Only one coroutine may
 sleep on a virtual clock at a time; periodic work is registered with :meth:`Clock.every` so that it runs
-at exact, reproducible times.
+at exact, reproducible times. A sleep may be woken early through an event a periodic task sets (the
+engine waits long and is woken by the poll that sees what it waits for): it returns at that task's time,
+after the hooks have caught up to it.
 """
 
 from __future__ import annotations
 
 import asyncio
+import contextlib
 import heapq
 import itertools
 import time
@@ -46,12 +49,12 @@ class Clock(Protocol):
         """Current campaign time, ns since the Unix epoch."""
         ...
 
-    async def sleep(self, seconds: float) -> None:
-        """Wait ``seconds`` of clock time."""
+    async def sleep(self, seconds: float, *, wake: asyncio.Event | None = None) -> None:
+        """Wait ``seconds`` of clock time, or less if ``wake`` is (or gets) set."""
         ...
 
-    async def sleep_until(self, t_ns: int) -> None:
-        """Wait until the clock reads at least ``t_ns``."""
+    async def sleep_until(self, t_ns: int, *, wake: asyncio.Event | None = None) -> None:
+        """Wait until the clock reads at least ``t_ns``, or until ``wake`` is set."""
         ...
 
     def every(self, period_s: float, task: PeriodicTask, *, name: str = "") -> Timer:
@@ -78,11 +81,16 @@ class RealClock:
             return real_ns + self._offset_ns
         return self._origin_ns + self._offset_ns + round((real_ns - self._origin_ns) * self.speed)
 
-    async def sleep(self, seconds: float) -> None:
-        await asyncio.sleep(max(0.0, seconds) / self.speed)
+    async def sleep(self, seconds: float, *, wake: asyncio.Event | None = None) -> None:
+        real_s = max(0.0, seconds) / self.speed
+        if wake is None:
+            await asyncio.sleep(real_s)
+            return
+        with contextlib.suppress(TimeoutError):
+            await asyncio.wait_for(wake.wait(), real_s)
 
-    async def sleep_until(self, t_ns: int) -> None:
-        await self.sleep((t_ns - self.now_ns()) / NS_PER_S)
+    async def sleep_until(self, t_ns: int, *, wake: asyncio.Event | None = None) -> None:
+        await self.sleep((t_ns - self.now_ns()) / NS_PER_S, wake=wake)
 
     def every(self, period_s: float, task: PeriodicTask, *, name: str = "") -> Timer:
         if period_s <= 0:
@@ -147,17 +155,17 @@ class VirtualClock:
         heapq.heappush(self._timers, timer)
         return timer
 
-    async def sleep(self, seconds: float) -> None:
-        await self.sleep_until(self._now_ns + max(0, round(seconds * NS_PER_S)))
+    async def sleep(self, seconds: float, *, wake: asyncio.Event | None = None) -> None:
+        await self.sleep_until(self._now_ns + max(0, round(seconds * NS_PER_S)), wake=wake)
 
-    async def sleep_until(self, t_ns: int) -> None:
+    async def sleep_until(self, t_ns: int, *, wake: asyncio.Event | None = None) -> None:
         if self._sleeping:
             raise RuntimeError("only one coroutine may sleep on a VirtualClock at a time")
         self._sleeping = True
         try:
             # Let socket and pty traffic already under way settle before time moves.
             await asyncio.sleep(0)
-            while self._now_ns < t_ns:
+            while self._now_ns < t_ns and not (wake is not None and wake.is_set()):
                 boundary_ns = min(t_ns, self._hooked_ns + self._max_step_ns)
                 next_ns = boundary_ns
                 while self._timers and self._timers[0].cancelled:
@@ -171,6 +179,9 @@ class VirtualClock:
                 else:
                     self._now_ns = next_ns
                 await self._run_due_timers()
+            if self._hooked_ns < self._now_ns:
+                # Woken between steps: the world still catches up to the time the sleeper sees.
+                await self._advance_to(self._now_ns)
         finally:
             self._sleeping = False
 

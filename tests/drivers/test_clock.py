@@ -93,3 +93,36 @@ async def test_scaled_real_clock_runs_faster_and_sleeps_shorter() -> None:
 def test_real_clock_offset_continues_a_later_clock() -> None:
     ahead = RealClock(offset_ns=3600 * NS_PER_S)
     assert ahead.now_ns() - RealClock().now_ns() > 3599 * NS_PER_S
+
+
+async def test_a_timer_can_wake_a_virtual_sleep_and_the_hooks_catch_up_to_it() -> None:
+    clock = VirtualClock(START_NS, max_step_s=10.0)
+    wake = asyncio.Event()
+    hooks: list[int] = []
+
+    async def hook(t_ns: int) -> None:
+        hooks.append(t_ns - START_NS)
+
+    async def poll() -> None:
+        if clock.now_ns() - START_NS >= 2_300_000_000:
+            wake.set()
+
+    clock.add_advance_hook(hook)
+    clock.every(0.1, poll)
+    await clock.sleep(60.0, wake=wake)
+    # Woken by the poll at 2.3 s, not at the end of the 60 s; the world was brought up to 2.3 s.
+    assert clock.now_ns() - START_NS == 2_300_000_000
+    assert hooks == [2_300_000_000]
+    # An event already set returns at once.
+    await clock.sleep(5.0, wake=wake)
+    assert clock.now_ns() - START_NS == 2_300_000_000
+
+
+async def test_a_real_sleep_ends_when_woken() -> None:
+    clock = RealClock()
+    wake = asyncio.Event()
+    asyncio.get_running_loop().call_later(0.05, wake.set)
+    started = clock.now_ns()
+    await clock.sleep(30.0, wake=wake)
+    assert wake.is_set()
+    assert clock.now_ns() - started < 10 * NS_PER_S
