@@ -50,6 +50,11 @@ class Operator(Protocol):
         """Ask for ``request.pose``; return once the operator says it is done (or gives up)."""
         ...
 
+    async def wait_at_pause(self, reason: str) -> bool:
+        """The campaign paused (hardware already safe): True once a person says to go on, False to end
+        the run as resumable. Only a person at a terminal can answer; automated back-ends return False."""
+        ...
+
     async def close(self) -> None: ...
 
 
@@ -95,6 +100,9 @@ class CommandOperator:
             return OperatorResponse("done", detail)
         return OperatorResponse("failed", f"exit status {process.returncode}: {detail}")
 
+    async def wait_at_pause(self, reason: str) -> bool:
+        return False
+
     async def close(self) -> None:
         return None
 
@@ -137,6 +145,9 @@ class FixtureOperator:
         if not reply.startswith("POSE "):
             raise OperatorError(f"fixture answered {reply!r} to GET")
         return reply.split(maxsplit=1)[1]
+
+    async def wait_at_pause(self, reason: str) -> bool:
+        return False
 
     async def close(self) -> None:
         return None

@@ -29,10 +29,18 @@ from drivers.regmap import load_register_map
 from drivers.station import CanTransport, RtuTransport, Station, load_station
 from drivers.table import ModbusRateTable, TableError
 from orchestrator.cli import EXIT_BAD_INPUT, EXIT_OK, EXIT_QUALITY, EXIT_RESUMABLE, UsageError
-from orchestrator.engine import CampaignStopped, Devices, Engine, quality_failures, write_atomic
+from orchestrator.engine import (
+    CampaignStopped,
+    Devices,
+    Engine,
+    EngineResult,
+    OperatorStopped,
+    quality_failures,
+    write_atomic,
+)
 from orchestrator.journal import Journal, JournalError
 from orchestrator.terminal_operator import TerminalOperator
-from orchestrator.view import make_view
+from orchestrator.view import View, make_view
 from procedures.earth import normal_gravity_mps2
 from procedures.plan import Step, build_plan
 from procedures.schema import Procedure, builtin_procedure_path, check_against_station, procedure_from_data
@@ -265,6 +273,27 @@ def load_campaign_dir(campaign_dir: Path) -> Campaign:
 # -- running -------------------------------------------------------------------------------------------
 
 
+async def _run_with_pauses(engine: Engine, operator: Operator, journal: Journal, view: View) -> EngineResult:
+    """Run the engine; at a pause (a device fault, a soak that timed out, a full disk) wait for a person
+    at the terminal, then go on in this process, or end the run as resumable (DESIGN §10)."""
+    reset_table_fault = False
+    while True:
+        try:
+            return await engine.run(reset_table_fault=reset_table_fault)
+        except OperatorStopped:
+            raise
+        except CampaignStopped as exc:
+            with view.aside():
+                go_on = await operator.wait_at_pause(str(exc))
+            if not go_on:
+                raise
+            journal.log_event(
+                engine.clock.now_ns(), "info", {"message": f"continued at the terminal after a pause: {exc}"}
+            )
+            view.message(f"continuing after the pause: {exc}")
+            reset_table_fault = True
+
+
 async def run_engine(
     campaign: Campaign,
     journal: Journal,
@@ -288,10 +317,9 @@ async def run_engine(
             print(f"fogcal: {name}: already stopping; bringing the hardware to a safe state", file=sys.stderr)
             return
         stop_reason.append(name)
+        engine.request_stop(name)
         task.cancel()
 
-    for signum in (signal.SIGINT, signal.SIGTERM):
-        loop.add_signal_handler(signum, on_signal, signum)
     engine = Engine(
         procedure=campaign.procedure,
         station=campaign.station,
@@ -308,6 +336,8 @@ async def run_engine(
         reconnects_counter=device_set.reconnects,
         on_step=on_step,
     )
+    for signum in (signal.SIGINT, signal.SIGTERM):
+        loop.add_signal_handler(signum, on_signal, signum)
     try:
         try:
             await device_set.connect()
@@ -315,7 +345,7 @@ async def run_engine(
             raise CampaignStopped(f"cannot reach the station's devices: {exc}") from exc
         if on_started is not None:
             await on_started()
-        result = await engine.run()
+        result = await _run_with_pauses(engine, device_set.devices.operator, journal, view)
     except CampaignStopped as exc:
         print(f"fogcal: stopped: {exc}. Resume with: fogcal resume {campaign.dir}", file=sys.stderr)
         log.warning("stopped: %s", exc)

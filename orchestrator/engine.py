@@ -66,7 +66,8 @@ DATA_DIR = "data"
 POSE_CHECK_S = 2.0
 MAX_POSE_ATTEMPTS = 5
 AT_RATE_TIMEOUT_S = 120.0
-RATE_CHECK_S = 1.0
+CHECK_S = 1.0
+VIRTUAL_CHECK_S = 10.0
 MOVE_TIMEOUT_S = 300.0
 STOP_TIMEOUT_S = 120.0
 CHAMBER_POLL_DURING_SEGMENTS_S = 10.0
@@ -82,6 +83,10 @@ class DeviceFault(CampaignStopped):
 
 class RecordingFailed(CampaignStopped):
     """A segment file or the journal could not be written (disk full, read-only, removed)."""
+
+
+class OperatorStopped(CampaignStopped):
+    """The operator chose to stop at a prompt: not a pause to wait at, the person already answered."""
 
 
 @dataclass
@@ -210,6 +215,13 @@ class Engine:
         self._recent: deque[ImuBlock] = deque(maxlen=64)
         self._segments: dict[str, Segment] = {}
         self._fault: CampaignStopped | None = None
+        self._wake = asyncio.Event()
+        self._stop_requested: str | None = None
+        self._table_condition: Callable[[TableState], bool] | None = None
+        self._table_polls = 0
+        # How often a long wait looks up (progress, timeouts); polls wake it for what it waits for. On
+        # the virtual clock each look costs the world a catch-up, and nobody watches a bar move.
+        self._check_s = VIRTUAL_CHECK_S if self.clock.virtual else CHECK_S
         self._pose: str | None = None
         self._pose_verified = False
         self._table_timer: Timer | None = None
@@ -259,8 +271,7 @@ class Engine:
         # Raised in a listener or a poll, the error would end the IMU stream or the poll timer; kept
         # as a fault, the engine stops at its next wait with the hardware still answering.
         rec.failed = True
-        if self._fault is None:
-            self._fault = RecordingFailed(f"recording failed: {exc}")
+        self._set_fault(RecordingFailed(f"recording failed: {exc}"))
 
     # -- periodic polls -----------------------------------------------------------------------------
 
@@ -268,10 +279,10 @@ class Engine:
         try:
             state = await self.devices.table.read_state()
         except Exception as exc:
-            if self._fault is None:
-                self._fault = DeviceFault(f"rate table stopped answering: {exc}")
+            self._set_fault(DeviceFault(f"rate table stopped answering: {exc}"))
             return
         self._last_table = state
+        self._table_polls += 1
         rec = self._recording
         if rec is not None and not rec.failed:
             try:
@@ -280,16 +291,17 @@ class Engine:
                 )
             except RecorderError as exc:
                 self._recording_failed(rec, exc)
-        if (state.estop or state.faulted) and self._fault is None:
+        if state.estop or state.faulted:
             estop = " (e-stop)" if state.estop else ""
-            self._fault = DeviceFault(f"rate table fault {_fault_name(state.fault)}{estop}")
+            self._set_fault(DeviceFault(f"rate table fault {_fault_name(state.fault)}{estop}"))
+        if self._table_condition is not None and self._table_condition(state):
+            self._wake.set()
 
     async def _poll_chamber(self) -> None:
         try:
             state = await self.devices.chamber.read_state()
         except Exception as exc:
-            if self._fault is None:
-                self._fault = DeviceFault(f"chamber stopped answering: {exc}")
+            self._set_fault(DeviceFault(f"chamber stopped answering: {exc}"))
             return
         self._last_chamber = state
         rec = self._recording
@@ -302,8 +314,8 @@ class Engine:
                 self._recording_failed(rec, exc)
             if rec.soak is not None:
                 rec.soak.add_chamber(state.t_ns, state.air_c, state.setpoint_c)
-        if state.alarm and self._fault is None:
-            self._fault = DeviceFault(f"chamber alarm {state.alarm}")
+        if state.alarm:
+            self._set_fault(DeviceFault(f"chamber alarm {state.alarm}"))
         self.view.chamber(state, self._recent[-1].temperature_c[-1] if self._recent else None)
 
     def _start_table_polling(self) -> None:
@@ -317,12 +329,62 @@ class Engine:
             self._table_timer.cancel()
             self._table_timer = None
 
+    def request_stop(self, reason: str) -> None:
+        """Ctrl-C or SIGTERM: the campaign stops at the next wait, even if the task's cancellation was
+        lost (Python 3.11's ``asyncio.wait_for`` swallows one that races a reply: pymodbus waits so)."""
+        self._stop_requested = reason
+        self._wake.set()
+
+    def _set_fault(self, fault: CampaignStopped) -> None:
+        # The first fault is the one reported; it also ends the engine's current wait.
+        if self._fault is None:
+            self._fault = fault
+        self._wake.set()
+
     async def _wait(self, seconds: float) -> None:
-        """Sleep on the campaign clock, then surface any fault the polls saw."""
-        await self.clock.sleep(seconds)
+        """Sleep on the campaign clock, then surface any fault the polls saw. A fault, or a table poll
+        meeting the condition of :meth:`_wait_for_table`, ends the sleep early."""
+        self._raise_on_fault()
+        self._wake.clear()
+        await self.clock.sleep(seconds, wake=self._wake)
         self._raise_on_fault()
 
+    async def _wait_for_table(
+        self,
+        condition: Callable[[TableState], bool],
+        timeout_s: float | None,
+        what: str,
+        *,
+        progress: Callable[[TableState], float] | None = None,
+    ) -> TableState:
+        """Wait until a table poll taken from now on meets ``condition`` (the table is polled at its
+        period meanwhile; the engine wakes on that poll); DeviceFault ``what`` after ``timeout_s``."""
+        polled_here = self._table_timer is None
+        self._start_table_polling()
+        self._table_condition = condition
+        start_ns = self.clock.now_ns()
+        first_poll = self._table_polls + 1
+        try:
+            while True:
+                state = self._last_table
+                if state is not None and self._table_polls >= first_poll:
+                    if condition(state):
+                        return state
+                    if progress is not None:
+                        self.view.progress(progress(state))
+                elapsed_s = (self.clock.now_ns() - start_ns) / NS_PER_S
+                if timeout_s is not None and elapsed_s > timeout_s:
+                    raise DeviceFault(what)
+                wait_s = self._check_s if timeout_s is None else min(self._check_s, timeout_s - elapsed_s)
+                await self._wait(max(wait_s, self.station.table.poll_period_s))
+        finally:
+            self._table_condition = None
+            if polled_here:
+                self._stop_table_polling()
+
     def _raise_on_fault(self) -> None:
+        if self._stop_requested is not None:
+            raise asyncio.CancelledError(self._stop_requested)
         if self._fault is not None:
             fault, self._fault = self._fault, None
             raise fault
@@ -426,11 +488,15 @@ class Engine:
 
     # -- the campaign --------------------------------------------------------------------------------
 
-    async def run(self) -> EngineResult:
-        """Execute every step not yet done; on any abort leave the hardware safe and re-raise."""
+    async def run(self, *, reset_table_fault: bool = False) -> EngineResult:
+        """Execute every step not yet done; on any abort leave the hardware safe and re-raise.
+
+        After a :class:`CampaignStopped` it may be called again (a pause the operator ended): it goes on
+        as a resume would, rerunning the interrupted step from its start. ``reset_table_fault``: the
+        operator has seen the table's latched fault and cleared its cause (never an e-stop)."""
         try:
             self._set_aside_unfinished_files()
-            await self._prepare()
+            await self._prepare(reset_table_fault=reset_table_fault)
             for step in self.plan:
                 if self.journal.is_done(step.id):
                     self._note_done(step)
@@ -480,21 +546,23 @@ class Engine:
         if step.kind == "fit":
             self._needs_resoak = False
 
-    async def _prepare(self) -> None:
+    async def _prepare(self, *, reset_table_fault: bool = False) -> None:
         """Bring the hardware to a known state: table stopped and disabled, devices answering."""
         d = self.devices
         self.journal.log_event(self.clock.now_ns(), "info", {"message": "campaign started or resumed"})
         await self._poll_chamber()
         self._raise_on_fault()
         state = await d.table.read_state()
-        if state.fault == TableFault.WATCHDOG and not state.estop:
+        if state.faulted and not state.estop and (state.fault == TableFault.WATCHDOG or reset_table_fault):
             # A host that froze or died left the watchdog's own fault, with the table braked to rest: the
-            # next session resets it (drivers/TABLE_MAP.md). Any other fault needs a person.
+            # next session resets it (drivers/TABLE_MAP.md). Any other fault needs a person: one who
+            # answered a pause prompt.
             if state.moving:
                 await d.table.wait_at_rest(STOP_TIMEOUT_S)
             await d.table.reset_fault()
+            who = "the operator cleared" if reset_table_fault else "an earlier session left"
             self.journal.log_event(
-                self.clock.now_ns(), "info", {"message": "reset the watchdog fault an earlier session left"}
+                self.clock.now_ns(), "info", {"message": f"reset the table fault {state.fault} {who}"}
             )
             state = await d.table.read_state()
         if state.faulted or state.estop:
@@ -638,15 +706,11 @@ class Engine:
     async def _move_to(self, angle_deg: float) -> TableState:
         table = self.devices.table
         await table.move_to(angle_deg, min(self.procedure.rates_dps), self.procedure.accel_dps2)
-        elapsed = 0.0
-        while True:
-            await self._wait(self.station.table.poll_period_s)
-            elapsed += self.station.table.poll_period_s
-            state = await table.read_state()
-            if state.in_position and not state.moving:
-                return state
-            if elapsed > MOVE_TIMEOUT_S:
-                raise DeviceFault(f"rate table did not reach {angle_deg:g}° within {MOVE_TIMEOUT_S:g} s")
+        return await self._wait_for_table(
+            lambda s: s.in_position and not s.moving,
+            MOVE_TIMEOUT_S,
+            f"rate table did not reach {angle_deg:g}° within {MOVE_TIMEOUT_S:g} s",
+        )
 
     def _detected_pose(self) -> str | None:
         blocks = list(self._recent)
@@ -699,14 +763,15 @@ class Engine:
                 f"fogcal: put the fixture in {step.pose} (point {step.point}, {step.setpoint_c:g} °C)"
             )
             try:
-                response: OperatorResponse = await operator.request_pose(request)
+                with self.view.aside():
+                    response: OperatorResponse = await operator.request_pose(request)
             except OperatorError as exc:
                 raise CampaignStopped(f"operator back-end failed: {exc}") from None
             if response.response == "abort":
                 self.journal.log_event(
                     self.clock.now_ns(), "response", {"prompt_id": prompt_id, "response": "abort"}
                 )
-                raise CampaignStopped(f"operator stopped the campaign at {step.id}: {response.detail}")
+                raise OperatorStopped(f"operator stopped the campaign at {step.id}: {response.detail}")
             detected = await self._read_pose() if response.response == "done" else None
             accepted = detected == step.pose
             now = self.clock.now_ns()
@@ -812,37 +877,23 @@ class Engine:
         rate = step.commanded_rate_dps
         await table.set_rate(rate, self.procedure.accel_dps2)
         poll_s = self.station.table.poll_period_s
-        # The table is polled at its own period (a clock timer); the engine looks at the latest state
-        # in longer waits, which keeps a dry-run's clock loop short without coarser /table/state.
-        check_s = max(poll_s, RATE_CHECK_S)
-        waited = 0.0
-        while True:
-            await self._wait(check_s)
-            waited += check_s
-            state = self._last_table
-            if (
-                state is not None
-                and state.at_rate
-                and math.copysign(1.0, state.rate_dps) == math.copysign(1.0, rate)
-            ):
-                break
-            if waited > AT_RATE_TIMEOUT_S:
-                raise DeviceFault(f"rate table did not reach {rate:g} °/s within {AT_RATE_TIMEOUT_S:g} s")
+        state = await self._wait_for_table(
+            lambda s: s.at_rate and math.copysign(1.0, s.rate_dps) == math.copysign(1.0, rate),
+            AT_RATE_TIMEOUT_S,
+            f"rate table did not reach {rate:g} °/s within {AT_RATE_TIMEOUT_S:g} s",
+        )
         settle_deg = max(self.procedure.settle.revolutions * 360.0, self.procedure.settle.min_s * abs(rate))
         record_deg = self.procedure.revolutions * 360.0
-        assert self._last_table is not None
-        start_angle = self._last_table.angle_deg
+        start_angle = state.angle_deg
         # A little more than the configured turns: the fitter picks whole revolutions by angle.
         margin_deg = 2.0 * abs(rate) * poll_s
         target = settle_deg + record_deg + margin_deg
-        while True:
-            state = self._last_table
-            turned = abs(state.angle_deg - start_angle) if state is not None else 0.0
-            if turned >= target:
-                return
-            self.view.progress(turned / target)
-            remaining_s = (target - turned) / abs(rate)
-            await self._wait(min(check_s, max(poll_s, remaining_s)))
+        await self._wait_for_table(
+            lambda s: abs(s.angle_deg - start_angle) >= target,
+            None,
+            "",
+            progress=lambda s: abs(s.angle_deg - start_angle) / target,
+        )
 
     async def _static_segment(self, step: Step) -> None:
         table = self.devices.table
@@ -858,7 +909,7 @@ class Engine:
         await self._wait(hold.settle_s)
         remaining = duration
         while remaining > 0:
-            chunk = min(remaining, 1.0)
+            chunk = min(remaining, self._check_s)
             await self._wait(chunk)
             remaining -= chunk
             self.view.progress(1.0 - remaining / duration)

@@ -243,6 +243,9 @@ class PromptedFixture:
             return answer
         return await self._fixture.request_pose(request)
 
+    async def wait_at_pause(self, reason: str) -> bool:
+        return await self._terminal.wait_at_pause(reason)
+
     async def close(self) -> None:
         await self._fixture.close()
 
@@ -286,10 +289,14 @@ async def _run_dry(
     clock: VirtualClock,
     operator_mode: str,
     faults: LabFaults | None,
+    wrap_operator: Callable[[Operator], Operator] | None = None,
 ) -> int:
     """Run the engine against a started lab; the station is the lab's, its ports and pty of this run."""
     station, _ = _station_model(lab, str(campaign.dir / "station.yaml"))
-    devices = build_devices(station, clock, operator=_operator_for(lab, operator_mode))
+    operator = _operator_for(lab, operator_mode)
+    if wrap_operator is not None:
+        operator = wrap_operator(operator)
+    devices = build_devices(station, clock, operator=operator)
     # The simulated IMU's counter starts at 0 with the world: the sample-time anchor is exact.
     devices.devices.imu.set_anchor(lab.world.start_ns, 0)
     lab.attach_reader(clock, devices.devices.imu)
@@ -319,12 +326,16 @@ def run_dry_campaign(
     operator: str = "auto",
     faults: LabFaults | None = None,
     on_lab: Callable[[SimLab], None] | None = None,
+    wrap_operator: Callable[[Operator], Operator] | None = None,
 ) -> int:
     """A dry-run campaign in ``out_dir``; returns the exit code ``fogcal dry-run`` would (bad input: 2,
     after a one-line message on stderr). ``on_lab`` sees the simulated lab after the run, before its
-    servers stop (e.g. ``lab.table.command_log``); an internal error raises."""
+    servers stop (e.g. ``lab.table.command_log``); ``wrap_operator`` may stand in for the person (e.g.
+    one who answers a pause); an internal error raises."""
     try:
-        return _run_dry_campaign(out_dir, procedure, truth, seed, epoch_ns, operator, faults, on_lab)
+        return _run_dry_campaign(
+            out_dir, procedure, truth, seed, epoch_ns, operator, faults, on_lab, wrap_operator
+        )
     except (ConfigError, UsageError) as exc:
         return _bad_input(exc)
 
@@ -338,6 +349,7 @@ def _run_dry_campaign(
     operator: str,
     faults: LabFaults | None,
     on_lab: Callable[[SimLab], None] | None,
+    wrap_operator: Callable[[Operator], Operator] | None,
 ) -> int:
     if operator not in OPERATOR_MODES:
         raise UsageError(f"--operator {operator!r}: allowed: {', '.join(OPERATOR_MODES)}")
@@ -376,7 +388,7 @@ def _run_dry_campaign(
                 },
             )
             try:
-                return await _run_dry(campaign, journal, lab, clock, operator, faults)
+                return await _run_dry(campaign, journal, lab, clock, operator, faults, wrap_operator)
             finally:
                 journal.close()
         finally:

@@ -54,10 +54,17 @@ class TerminalOperator:
         stream: TextIO | None = None,
         read_line: Callable[[], str] | None = None,
         operator_name: str = "",
+        interactive: bool | None = None,
     ) -> None:
         self._stream = stream or sys.stdout
         self._read_line = read_line or sys.stdin.readline
         self._operator_name = operator_name
+        # A pause waits only for a person who can see it: stdin and the output on a terminal.
+        self.interactive = (
+            interactive
+            if interactive is not None
+            else read_line is None and sys.stdin.isatty() and self._stream.isatty()
+        )
 
     async def request_pose(self, request: PoseRequest) -> OperatorResponse:
         out = self._stream
@@ -78,6 +85,19 @@ class TerminalOperator:
         if line.strip().lower() in {"a", "abort", "q", "quit"}:
             return OperatorResponse("abort", "operator stopped the campaign")
         return OperatorResponse("done", "confirmed at the terminal")
+
+    async def wait_at_pause(self, reason: str) -> bool:
+        if not self.interactive:
+            return False
+        out = self._stream
+        out.write("\a\n" + "=" * 60 + "\n")
+        out.write(f"Campaign paused: {reason}\n")
+        out.write("The table is stopped and disabled; the chamber is in the station's safe state.\n")
+        out.write("Fix the cause, then press Enter to continue (a latched table fault is reset),\n")
+        out.write("or type 'q' and Enter to stop here; the campaign can be resumed later.\n> ")
+        out.flush()
+        line = await self._read_line_async()
+        return line != "" and line.strip().lower() not in {"q", "quit", "a", "abort"}
 
     async def _read_line_async(self) -> str:
         # A daemon thread rather than the loop's executor: an interrupted prompt leaves the thread

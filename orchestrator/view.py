@@ -7,8 +7,11 @@ terminal (CI, a log file, ``nohup``) the same events become one line each.
 
 from __future__ import annotations
 
+import contextlib
 import logging
 import sys
+from collections.abc import Iterator
+from contextlib import AbstractContextManager
 from typing import Any, Protocol, TextIO
 
 from drivers.chamber import ChamberState
@@ -26,6 +29,10 @@ class View(Protocol):
     def progress(self, fraction: float) -> None: ...
     def point(self, point: dict[str, Any]) -> None: ...
     def message(self, text: str) -> None: ...
+    def aside(self) -> AbstractContextManager[None]:
+        """Steps out of the way while a prompt has the terminal."""
+        ...
+
     def close(self) -> None: ...
 
 
@@ -96,6 +103,9 @@ class LogView:
     def message(self, text: str) -> None:
         self._emit("  " + text)
 
+    def aside(self) -> AbstractContextManager[None]:
+        return contextlib.nullcontext()
+
     def close(self) -> None:
         return None
 
@@ -154,6 +164,14 @@ class LiveView(LogView):
     def message(self, text: str) -> None:
         log.info(text)
         self._console.print(text)
+
+    @contextlib.contextmanager
+    def aside(self) -> Iterator[None]:
+        self._progress.stop()
+        try:
+            yield
+        finally:
+            self._progress.start()
 
     def close(self) -> None:
         self._progress.stop()
