@@ -11,7 +11,7 @@ from __future__ import annotations
 import heapq
 import os
 from array import array
-from collections.abc import Iterable, Iterator
+from collections.abc import Iterable, Iterator, Sequence
 from dataclasses import dataclass
 from itertools import chain
 from pathlib import Path
@@ -273,6 +273,29 @@ def read_channel(path_or_dir: str | os.PathLike[str], topic: str) -> Iterator[tu
         yield from heapq.merge(*streams, key=lambda item: item[0])
     else:
         yield from _iter_file(path, topic)
+
+
+def read_channels(
+    path_or_dir: str | os.PathLike[str], topics: Sequence[str]
+) -> dict[str, list[tuple[int, Any]]]:
+    """Like :func:`read_channel` for several topics at once: each file is read once (chunks hold every
+    topic, so one pass per topic would decompress and parse the whole campaign again)."""
+    path = Path(path_or_dir)
+    files = segment_files(path) if path.is_dir() else [path]
+    found: dict[str, list[tuple[int, Any]]] = {topic: [] for topic in topics}
+    for file in files:
+        with open(file, "rb") as stream:
+            reader = _open_reader(file, stream)
+            try:
+                # In file order, sorted below: the reader's log-time merge costs more than one sort.
+                messages = reader.iter_messages(topics=list(topics), log_time_order=False)
+                for _schema, channel, message in messages:
+                    found[channel.topic].append((message.log_time, _decode(file, channel, message)))
+            except McapError as error:
+                raise McapReadError(f"{file}: damaged MCAP file: {error}") from error
+    for messages in found.values():
+        messages.sort(key=lambda item: item[0])
+    return found
 
 
 class _Copier:

@@ -14,6 +14,7 @@ from __future__ import annotations
 
 import contextlib
 import errno
+import math
 import os
 from collections.abc import Mapping
 from dataclasses import dataclass
@@ -212,7 +213,7 @@ def to_strict_json(obj: Any) -> bytes:
 
 def _finite_or_none(value: float) -> float | None:
     as_float = float(value)
-    return as_float if np.isfinite(as_float) else None
+    return as_float if math.isfinite(as_float) else None
 
 
 def segment_file_stem(segment_id: str) -> str:

@@ -32,8 +32,8 @@ from numpy.typing import NDArray
 
 from orchestrator.engine import write_atomic
 from orchestrator.journal import Event, Journal, JournalError
-from orchestrator.mcapio import McapReadError, read_channel, segment_files
-from orchestrator.recorder import INCOMPLETE_DIR, SUPERSEDED_DIR
+from orchestrator.mcapio import McapReadError, read_channel, read_channels, segment_files
+from orchestrator.recorder import INCOMPLETE_DIR, SUPERSEDED_DIR, segment_path
 from procedures.calibration import SENSOR_KEYS
 from procedures.compensate import Compensator
 from procedures.noise import NoiseResult, analyse_noise
@@ -322,39 +322,37 @@ def _load_recordings(data: CampaignData) -> None:
         data.notes.append("data/: no completed segment files (nothing was recorded yet)")
         return
     try:
-        for _t_ns, obj in read_channel(data_dir, "/campaign/segment"):
-            if isinstance(obj, dict):
-                data.segments.append(obj)
-        for t_ns, obj in read_channel(data_dir, "/chamber/state"):
+        channels = read_channels(
+            data_dir, ["/campaign/segment", "/chamber/state", "/table/state", "/operator", "/imu/trace"]
+        )
+        data.segments = [obj for _t_ns, obj in channels["/campaign/segment"] if isinstance(obj, dict)]
+        for t_ns, obj in channels["/chamber/state"]:
             data.chamber_air.add(t_ns, obj.get("air_c"))
             data.chamber_setpoint.add(t_ns, obj.get("setpoint_c"))
-        for t_ns, obj in read_channel(data_dir, "/table/state"):
+        for t_ns, obj in channels["/table/state"]:
             data.table_rate.add(t_ns, obj.get("rate_dps"))
-        data.operator_messages = [(t_ns, obj) for t_ns, obj in read_channel(data_dir, "/operator")]
-        for t_ns, obj in read_channel(data_dir, "/imu/trace"):
+        data.operator_messages = list(channels["/operator"])
+        # Every segment, at full rate or not, carries the 1 Hz trace: the IMU temperature is there.
+        for t_ns, obj in channels["/imu/trace"]:
             data.imu_temperature.add(t_ns, obj.get("temperature_c"))
         noise = next((s for s in data.segments if _NOISE_SEGMENT.search(str(s.get("segment_id", "")))), None)
-        _load_imu(data, data_dir, noise)
+        if noise is not None:
+            _load_noise_record(data, segment_path(data_dir, str(noise["segment_id"])), noise)
     except McapReadError as error:
         data.notes.append(f"data/: {error}")
 
 
-def _load_imu(data: CampaignData, data_dir: Path, noise: dict[str, Any] | None) -> None:
-    """IMU temperature (one value per /imu block) and, if there is one, the long static record."""
+def _load_noise_record(data: CampaignData, path: Path, noise: dict[str, Any]) -> None:
+    """The long static record's samples, from its own segment file, and their Allan deviation."""
     gyro: list[Any] = []
     accel: list[Any] = []
-    window = (int(noise["start_ns"]), int(noise["end_ns"])) if noise is not None else None
     period_ns = 0
-    for t_ns, block in read_channel(data_dir, "/imu"):
-        temps = [t for t in block.get("temperature_c") or [] if _is_number(t)]
-        if temps:
-            data.imu_temperature.add(t_ns, sum(temps) / len(temps))
-        if window is not None and window[0] <= t_ns <= window[1]:
-            gyro.extend(block["gyro_dps"])
-            accel.extend(block["accel_g"])
-            period_ns = int(block.get("period_ns") or period_ns)
-    if noise is None:
-        return
+    if path.is_file():
+        for t_ns, block in read_channel(path, "/imu"):
+            if int(noise["start_ns"]) <= t_ns <= int(noise["end_ns"]):
+                gyro.extend(block["gyro_dps"])
+                accel.extend(block["accel_g"])
+                period_ns = int(block.get("period_ns") or period_ns)
     data.noise_record = noise
     if period_ns <= 0 or len(gyro) < 1000:
         data.notes.append(f"{noise['segment_id']}: too few samples ({len(gyro)}) for an Allan deviation")
