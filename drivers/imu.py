@@ -19,6 +19,7 @@ import asyncio
 import collections
 import contextlib
 import errno
+import logging
 import os
 import threading
 from collections.abc import Callable, Mapping
@@ -32,6 +33,8 @@ from numpy.typing import NDArray
 
 from drivers.clock import NS_PER_S, Clock
 from drivers.frames import BlockDecoder, CanLayout, FrameLayout, load_can_layout, load_layout
+
+log = logging.getLogger(__name__)
 
 I64 = NDArray[np.int64]
 F64 = NDArray[np.float64]
@@ -72,7 +75,9 @@ class ImuSource(Protocol):
     """A stream of IMU samples handed to listeners in blocks.
 
     ``wait_for_bytes(n)`` is the dry-run's barrier: it returns once ``n`` bytes of the stream have been
-    read, decoded and handed to the listeners (it raises if the source stops or fails first).
+    read, decoded and handed to the listeners (it raises if the source stops or fails first). With
+    ``newest_ns`` the writer also says that those bytes hold every sample timed up to ``newest_ns`` and
+    none later: the only arrival time a virtual clock has, used to catch a counter that jumped.
     """
 
     rate_hz: float
@@ -91,7 +96,7 @@ class ImuSource(Protocol):
 
     def set_anchor(self, t_ns: int, seq: int) -> None: ...
 
-    async def wait_for_bytes(self, n: int) -> None: ...
+    async def wait_for_bytes(self, n: int, *, newest_ns: int | None = None) -> None: ...
 
 
 class SequenceUnwrapper:
@@ -149,17 +154,19 @@ class SampleTimebase:
         self._exact = False
         self._minima: collections.deque[tuple[int, int]] = collections.deque()
         self._last_t_ns: int | None = None
+        self._last_seq: int | None = None
+        self.counter_jumps = 0
 
     def set_anchor(self, t_ns: int, seq: int) -> None:
         self._anchor = (t_ns, seq)
         self._exact = True
+        self._last_seq = None
 
-    def times(self, unwrapped: I64, arrival_ns: int) -> I64:
-        """Times of a non-empty block of unwrapped counters whose newest sample arrived at ``arrival_ns``."""
+    def times(self, unwrapped: I64, arrival_ns: int, *, newest_ns: int | None = None) -> I64:
+        """Times of a non-empty block of unwrapped counters whose newest sample arrived at ``arrival_ns``
+        (``newest_ns``: no sample of the block is later; see :meth:`_exact_times`)."""
         if self._exact:
-            assert self._anchor is not None
-            anchor_ns, anchor_seq = self._anchor
-            return anchor_ns + (unwrapped - anchor_seq) * self.period_ns
+            return self._exact_times(unwrapped, newest_ns)
         self._fit(int(unwrapped[-1]), arrival_ns)
         assert self._anchor is not None
         anchor_ns, anchor_seq = self._anchor
@@ -170,6 +177,26 @@ class SampleTimebase:
             )
         t_ns = anchor_ns + (unwrapped - anchor_seq) * self.period_ns
         self._last_t_ns = int(t_ns[-1])
+        return t_ns
+
+    def _exact_times(self, unwrapped: I64, newest_ns: int | None) -> I64:
+        """Times from the exact anchor. A counter that jumped forward by J (a firmware glitch: no sample
+        is missing) would put every later sample J periods late; the writer's bound ``newest_ns`` shows
+        it, and the jump is placed at the block's largest counter step, where the anchor moves back."""
+        assert self._anchor is not None
+        anchor_ns, anchor_seq = self._anchor
+        t_ns = anchor_ns + (unwrapped - anchor_seq) * self.period_ns
+        if newest_ns is not None and t_ns[-1] > newest_ns:
+            jump = -(-(int(t_ns[-1]) - newest_ns) // self.period_ns)
+            previous = unwrapped[0] - 1 if self._last_seq is None else self._last_seq
+            steps = np.diff(unwrapped, prepend=previous)
+            # The latest of the largest steps: a jump of J is a step of J + 1.
+            at = int(steps.size - 1 - np.argmax(steps[::-1]))
+            t_ns[at:] -= jump * self.period_ns
+            self._anchor = (anchor_ns - jump * self.period_ns, anchor_seq)
+            self.counter_jumps += 1
+            log.warning("IMU counter %d samples ahead of time at seq %d: re-anchored", jump, unwrapped[at])
+        self._last_seq = int(unwrapped[-1])
         return t_ns
 
     def _fit(self, newest_seq: int, arrival_ns: int) -> None:
@@ -198,6 +225,7 @@ class _StreamCore:
         self._handed_bytes = 0
         self._waiters: list[tuple[int, asyncio.Future[None]]] = []
         self._failure: BaseException | None = None
+        self._newest_ns: int | None = None
 
     @property
     def bytes_received(self) -> int:
@@ -213,7 +241,14 @@ class _StreamCore:
         """Exact sample times from now on: sample ``seq`` (unwrapped) is at ``t_ns``."""
         self._timebase.set_anchor(t_ns, seq)
 
-    async def wait_for_bytes(self, n: int) -> None:
+    async def wait_for_bytes(self, n: int, *, newest_ns: int | None = None) -> None:
+        self._newest_ns = newest_ns
+        try:
+            await self._wait_for_bytes(n)
+        finally:
+            self._newest_ns = None
+
+    async def _wait_for_bytes(self, n: int) -> None:
         if self._handed_bytes >= n:
             return
         if self._failure is not None:
@@ -245,7 +280,7 @@ class _StreamCore:
                 raw_fn(raw)
             if unwrapped.size:
                 block = ImuBlock(
-                    t_ns=self._timebase.times(unwrapped, arrival_ns),
+                    t_ns=self._timebase.times(unwrapped, arrival_ns, newest_ns=self._newest_ns),
                     seq=unwrapped,
                     gyro_dps=gyro_dps[keep],
                     accel_g=accel_g[keep],
@@ -327,10 +362,14 @@ class SerialImu(_StreamCore):
         port.close()
         self._fail(ConnectionError(f"{self.port_path}: IMU source stopped"))
 
-    async def wait_for_bytes(self, n: int) -> None:
-        if self._read_bytes >= n > self._handed_bytes:
-            self._flush()
-        await super().wait_for_bytes(n)
+    async def wait_for_bytes(self, n: int, *, newest_ns: int | None = None) -> None:
+        self._newest_ns = newest_ns
+        try:
+            if self._read_bytes >= n > self._handed_bytes:
+                self._flush()
+            await self._wait_for_bytes(n)
+        finally:
+            self._newest_ns = None
 
     def _on_readable(self) -> None:
         assert self._serial is not None

@@ -96,7 +96,7 @@ class SimLab:
 
         async def produce_and_drain(t_ns: int) -> None:
             sent = await self.imu.produce_until(t_ns)
-            await reader.wait_for_bytes(sent)
+            await reader.wait_for_bytes(sent, newest_ns=t_ns)
 
         clock.add_advance_hook(produce_and_drain)
 

@@ -240,3 +240,26 @@ def test_fitted_anchor_ignores_late_arrivals() -> None:
     assert times[2][0] == t0 + 40 * period + 1_000_000
     assert times[4][0] == t0 + 80 * period + 1_000_000
     assert all(np.all(np.diff(t) == period) for t in times)
+
+
+def test_exact_anchor_recovers_from_a_counter_jump_at_the_writers_bound() -> None:
+    base = SampleTimebase(200.0)
+    period = 5_000_000
+    t0 = 10 * NS_PER_S
+    base.set_anchor(t0, 0)
+    # Block 1: samples 0..99, every one sent up to t0 + 99 periods.
+    first = base.times(np.arange(100), 0, newest_ns=t0 + 99 * period + 1)
+    assert first[-1] == t0 + 99 * period
+    # Block 2: 100 more samples; frame 130 was lost on the line (its time passed), and at the 161st the
+    # counter jumped by 3 (no time passed). True times: the writer's bound is the last sample's.
+    counters = np.concatenate((np.arange(100, 130), np.arange(131, 161), np.arange(164, 205)))
+    true_times = t0 + np.concatenate((np.arange(100, 130), np.arange(131, 161), np.arange(161, 202))) * period
+    got = base.times(counters, 0, newest_ns=int(true_times[-1]))
+    assert np.array_equal(got, true_times)
+    assert base.counter_jumps == 1
+    # Later blocks follow the moved anchor without a bound.
+    assert base.times(np.array([205]), 0)[0] == t0 + 202 * period
+    # Without the bound the jump goes unnoticed (what a dry-run did before): later samples are late.
+    blind = SampleTimebase(200.0)
+    blind.set_anchor(t0, 0)
+    assert blind.times(np.array([164]), 0)[0] == t0 + 164 * period

@@ -115,12 +115,7 @@ def test_no_corrupted_sample_is_ever_fitted(imu_run: LabRun) -> None:
     assert checked > 50_000
 
 
-@pytest.mark.xfail(
-    strict=True,
-    reason="drivers/imu.py: with the dry-run's exact anchor (set_anchor) a forward counter jump of J is "
-    "counted as J lost frames but every later sample is timed J periods late; a lab run re-anchors from "
-    "arrival times",
-)
 def test_sample_times_stay_true_after_a_counter_jump(imu_run: LabRun) -> None:
-    # Handling: the sample times follow the device's time, not a counter that jumped.
+    # Handling: SampleTimebase re-anchors at the first barrier the jumped counter overruns, so sample
+    # times follow the device's time, not the counter.
     assert mistimed_samples(imu_run, fitted_segments(imu_run.out_dir)) == {}
