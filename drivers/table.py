@@ -47,6 +47,12 @@ class TableStatus(enum.IntFlag):
     WATCHDOG_OK = 1 << 8
 
 
+# Plain ints for the state properties, read at every 10 Hz poll (IntFlag arithmetic is slow).
+_ENABLED, _MOVING, _AT_RATE, _IN_POSITION, _ESTOP, _FAULT = (
+    int(TableStatus[name]) for name in ("ENABLED", "MOVING", "AT_RATE", "IN_POSITION", "ESTOP", "FAULT")
+)
+
+
 class TableFault(enum.IntEnum):
     """Fault codes of :attr:`TableState.fault`."""
 
@@ -72,27 +78,27 @@ class TableState:
 
     @property
     def enabled(self) -> bool:
-        return bool(self.status & TableStatus.ENABLED)
+        return bool(self.status & _ENABLED)
 
     @property
     def moving(self) -> bool:
-        return bool(self.status & TableStatus.MOVING)
+        return bool(self.status & _MOVING)
 
     @property
     def at_rate(self) -> bool:
-        return bool(self.status & TableStatus.AT_RATE)
+        return bool(self.status & _AT_RATE)
 
     @property
     def in_position(self) -> bool:
-        return bool(self.status & TableStatus.IN_POSITION)
+        return bool(self.status & _IN_POSITION)
 
     @property
     def estop(self) -> bool:
-        return bool(self.status & TableStatus.ESTOP)
+        return bool(self.status & _ESTOP)
 
     @property
     def faulted(self) -> bool:
-        return self.fault != TableFault.NONE or bool(self.status & TableStatus.FAULT)
+        return self.fault != TableFault.NONE or bool(self.status & _FAULT)
 
 
 class TableError(Exception):
@@ -228,10 +234,14 @@ class TableMap:
     def canonical_status(self, device_status: int) -> int:
         """The device's status word translated bit by bit (by name) into :class:`TableStatus`."""
         status = 0
-        for name, bit in self.status_bits.items():
+        for bit, canonical in self._status_translation:
             if device_status >> bit & 1:
-                status |= TableStatus[name]
+                status |= canonical
         return status
+
+    @functools.cached_property
+    def _status_translation(self) -> tuple[tuple[int, int], ...]:
+        return tuple((bit, int(TableStatus[name])) for name, bit in self.status_bits.items())
 
 
 def table_map(regmap: RegisterMap) -> TableMap:

@@ -84,6 +84,15 @@ class TableServer:
         holding = [f for f in self.map.regmap.fields.values() if f.table == "holding"]
         self._holding_fields = sorted(holding, key=lambda f: f.address)
         self._holding = [0] * max(f.end for f in holding)
+        self._holding_values: dict[str, float | int | str] = {}
+        # The status word's bit values by name; a bit the map lacks is 0 (the flag is not shown).
+        flags = (
+            *("ENABLED", "MOVING", "AT_RATE", "IN_POSITION", "HOMED"),
+            *("FAULT", "ESTOP", "REMOTE", "WATCHDOG_OK"),
+        )
+        self._status_bit = {
+            name: 1 << self.map.status_bits[name] if name in self.map.status_bits else 0 for name in flags
+        }
         inputs = [f for f in self.map.regmap.fields.values() if f.table == "input"]
         self._valid_holding = frozenset(a for f in holding for a in range(f.address, f.end))
         self._valid_input = frozenset(a for f in inputs for a in range(f.address, f.end))
@@ -249,6 +258,7 @@ class TableServer:
         ):
             self._last_heartbeat_ns = t_ns
         self._holding = image
+        self._holding_values.clear()
         if command is not None:
             self._result = self._execute(t_ns, command)
             self._ack = int(decoded["command_sequence"])
@@ -276,8 +286,12 @@ class TableServer:
         return None
 
     def _holding_value(self, name: str) -> float | int | str:
-        f = self.map.field(name)
-        return decode_field(f, self._holding[f.address : f.end])
+        # Read at every poll, changed only by writes (which clear the cache).
+        value = self._holding_values.get(name)
+        if value is None:
+            f = self.map.field(name)
+            value = self._holding_values[name] = decode_field(f, self._holding[f.address : f.end])
+        return value
 
     def _stop_accel_dps2(self) -> float:
         accel = float(self._holding_value("accel_limit_dps2"))
@@ -361,22 +375,18 @@ class TableServer:
         fault = self._fault_code(state.fault)
         timeout_ms = int(self._holding_value("watchdog_timeout_ms"))
         heartbeat_fresh = t_ns - self._last_heartbeat_ns <= timeout_ms * 1_000_000
-        flags = {
-            "ENABLED": self._enabled,
-            "MOVING": state.moving,
-            "AT_RATE": state.at_rate and self._mode == "RATE",
-            "IN_POSITION": state.in_position and self._mode == "POSITION",
+        bits = self._status_bit
+        status = (
+            bits["ENABLED"] * self._enabled
+            | bits["MOVING"] * state.moving
+            | bits["AT_RATE"] * (state.at_rate and self._mode == "RATE")
+            | bits["IN_POSITION"] * (state.in_position and self._mode == "POSITION")
             # The simulated encoder is absolute: the angle reference is always valid.
-            "HOMED": True,
-            "FAULT": fault != TableFault.NONE,
-            "ESTOP": self._estop_pressed,
-            "REMOTE": True,
-            "WATCHDOG_OK": timeout_ms > 0 and not self._watchdog_tripped and heartbeat_fresh,
-        }
-        status = sum(
-            1 << self.map.status_bits[name]
-            for name, on in flags.items()
-            if on and name in self.map.status_bits
+            | bits["HOMED"]
+            | bits["FAULT"] * (fault != TableFault.NONE)
+            | bits["ESTOP"] * self._estop_pressed
+            | bits["REMOTE"]
+            | bits["WATCHDOG_OK"] * (timeout_ms > 0 and not self._watchdog_tripped and heartbeat_fresh)
         )
         device_us = (t_ns - self.boot_ns) // 1000
         values: dict[str, float | int | str] = {
