@@ -66,6 +66,7 @@ DATA_DIR = "data"
 POSE_CHECK_S = 2.0
 MAX_POSE_ATTEMPTS = 5
 AT_RATE_TIMEOUT_S = 120.0
+TURN_TIMEOUT_FACTOR = 1.5
 CHECK_S = 1.0
 VIRTUAL_CHECK_S = 10.0
 MOVE_TIMEOUT_S = 300.0
@@ -888,10 +889,12 @@ class Engine:
         # A little more than the configured turns: the fitter picks whole revolutions by angle.
         margin_deg = 2.0 * abs(rate) * poll_s
         target = settle_deg + record_deg + margin_deg
+        # A table that stops turning without reporting a fault must not hold the campaign for good.
+        turn_timeout_s = TURN_TIMEOUT_FACTOR * target / abs(rate) + AT_RATE_TIMEOUT_S
         await self._wait_for_table(
             lambda s: abs(s.angle_deg - start_angle) >= target,
-            None,
-            "",
+            turn_timeout_s,
+            f"rate table did not turn {target:.0f}° at {rate:g} °/s within {turn_timeout_s:.0f} s",
             progress=lambda s: abs(s.angle_deg - start_angle) / target,
         )
 

@@ -81,6 +81,7 @@ DEFAULT_EPOCH_NS = parse_epoch(DEFAULT_EPOCH)
 FAULT_ACTIONS = (
     "chamber_alarm",
     "table_fault",
+    "table_stall",
     "estop",
     "chamber_mute",
     "table_disconnect",
@@ -99,7 +100,7 @@ class ScheduledFault:
     time it starts it, in this run).
 
     ``action``: ``chamber_alarm`` (``value`` = alarm code), ``table_fault`` (``value`` = drive fault
-    code 3, 4 or 5), ``estop``, ``chamber_mute`` (the chamber stops answering for good),
+    code 3, 4 or 5), ``table_stall`` (the drive brakes to rest and reports nothing), ``estop``, ``chamber_mute`` (the chamber stops answering for good),
     ``table_disconnect`` / ``chamber_disconnect`` (the link is cut for ``value`` seconds),
     ``table_drop_replies`` / ``chamber_drop_replies`` (``value`` = fraction of replies lost for the rest
     of the run), ``sigint`` / ``sigterm`` (the signal is sent to this process: Ctrl-C or a kill).
@@ -189,6 +190,8 @@ class FaultScheduler:
             lab.world.set_chamber_alarm(now_ns, int(value))
         elif action == "table_fault":
             lab.table.inject_fault(TableFault(int(value)))
+        elif action == "table_stall":
+            lab.world.table_stop(now_ns, lab.table.max_accel_dps2)
         elif action == "estop":
             lab.table.press_estop()
         elif action == "chamber_mute":

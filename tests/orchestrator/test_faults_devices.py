@@ -117,6 +117,17 @@ def test_an_estop_mid_segment_stops_and_leaves_the_chamber_safe(estop: Stopped) 
     assert "START" not in _commands_after(estop.run.lab, estop_ns)
 
 
+def test_a_table_that_stalls_silently_is_a_safe_pause(tmp_path_factory: pytest.TempPathFactory) -> None:
+    # Handling: the rate segment's turn timeout in Engine._rate_segment (no fault is ever reported).
+    run, after, stderr = run_campaign(
+        tmp_path_factory.mktemp("stall") / "campaign", _mid_segment(ESTOP_STEP, "table_stall")
+    )
+    assert run.code == 3
+    assert "rate table did not turn" in stop_message(stderr)
+    assert after.chamber_setpoint_c == SAFE_SETPOINT_C
+    assert not after.table_moving
+
+
 def test_a_drive_fault_in_the_resumed_campaign_stops_it_again(resumed: Resumed) -> None:
     assert resumed.codes[0] == 3
     assert f"rate table fault {int(TableFault.DRIVE)}" in resumed.messages[0]
