@@ -14,7 +14,7 @@ from pymodbus.simulator import DataType, SimData, SimDevice
 from drivers.clock import VirtualClock
 from drivers.modbus import ModbusError, ModbusLink
 from drivers.regmap import parse_register_map
-from simulators.faults import FaultPlan, ModbusFaultInjector
+from simulators.faults import FaultDecision, FaultPlan, ModbusFaultInjector
 
 START_NS = 1_700_000_000_000_000_000
 
@@ -207,6 +207,35 @@ async def test_write_is_never_repeated_and_an_unanswered_one_is_resolved_by_read
     assert [fc for fc, _, _ in device.requests] == [16, 3, 3, 3, 3]
     with pytest.raises(ModbusError, match=r"write 2 x2: no reply within 0.15 s; outcome unknown"):
         await link.write_field(MAP, "count", 9, verify=False)
+
+
+class LostWriteRequests(FaultPlan):
+    """The next ``count`` write requests never reach the device (nothing carried out, no reply)."""
+
+    def __init__(self, count: int) -> None:
+        super().__init__(seed=1)
+        self.remaining = count
+
+    def decide(self, t_ns: int, function_code: int | None = None) -> FaultDecision:
+        if self.remaining and function_code in (6, 16):
+            self.remaining -= 1
+            return FaultDecision("mute")
+        return super().decide(t_ns, function_code)
+
+
+async def test_an_unanswered_write_that_did_not_arrive_is_an_error_not_a_repeat() -> None:
+    lossy = Device(VirtualClock(START_NS), plan=LostWriteRequests(1))
+    await lossy.start()
+    try:
+        lossy_link = make_link(lossy.port)
+        await lossy_link.connect()
+        with pytest.raises(ModbusError, match=r"read-back \[0, 0\] shows the write \[7, 0\] did not arrive"):
+            await lossy_link.write_field(MAP, "count", 7)
+        # Sent once, then only read back: the link never repeats a write on its own.
+        assert [fc for fc, _, _ in lossy.requests] == [16, 3]
+        await lossy_link.close()
+    finally:
+        await lossy.stop()
 
 
 async def test_failed_verify_raises(device: Device, link: ModbusLink) -> None:
