@@ -55,7 +55,7 @@ from simulators.truth import Truth, default_truth, load_truth, parse_truth
 TRUTH_FILE = "truth.yaml"
 TRUTH_AT_POINTS_FILE = "truth_at_points.json"
 # Several world seconds per clock step keep the pty busy without holding much in memory.
-DRY_RUN_MAX_STEP_S = 10.0
+DRY_RUN_MAX_STEP_S = 60.0
 DEFAULT_EPOCH = "2026-01-01T00:00:00Z"
 OPERATOR_MODES = ("auto", "prompt")
 
@@ -100,7 +100,8 @@ class ScheduledFault:
     time it starts it, in this run).
 
     ``action``: ``chamber_alarm`` (``value`` = alarm code), ``table_fault`` (``value`` = drive fault
-    code 3, 4 or 5), ``table_stall`` (the drive brakes to rest and reports nothing), ``estop``, ``chamber_mute`` (the chamber stops answering for good),
+    code 3, 4 or 5), ``table_stall`` (the drive brakes to rest and reports nothing), ``estop``,
+    ``chamber_mute`` (the chamber stops answering for good),
     ``table_disconnect`` / ``chamber_disconnect`` (the link is cut for ``value`` seconds),
     ``table_drop_replies`` / ``chamber_drop_replies`` (``value`` = fraction of replies lost for the rest
     of the run), ``sigint`` / ``sigterm`` (the signal is sent to this process: Ctrl-C or a kill).
