@@ -607,6 +607,7 @@ class DecodedBlock:
     frames: int
     rejected: int
     resyncs: int
+    stream_offset: I64  # where each good frame starts in the whole stream fed so far (bytes)
 
     def __len__(self) -> int:
         return self.frames
@@ -636,9 +637,11 @@ class BlockDecoder:
         arr = np.frombuffer(buf, np.uint8)
         n = arr.size
         length = self.layout.length
+        base = self.bytes - n
         clean = self._clean_run(arr)
         if clean is not None:
-            return self._decoded(clean, frames=clean.shape[0], rejected=0, resyncs=0)
+            offsets = base + np.arange(clean.shape[0], dtype=np.int64) * length
+            return self._decoded(clean, frames=clean.shape[0], rejected=0, resyncs=0, offsets=offsets)
         candidates = self._find_headers(arr)
         complete = candidates[candidates + length <= n]
         windows = (
@@ -668,7 +671,10 @@ class BlockDecoder:
 
         resyncs = self._count_skips(accepted, length, tail_start)
         good = windows if accepted_rows.size == windows.shape[0] else windows[accepted_rows]
-        return self._decoded(good, frames=int(accepted.size), rejected=rejected, resyncs=resyncs)
+        offsets = base + accepted.astype(np.int64)
+        return self._decoded(
+            good, frames=int(accepted.size), rejected=rejected, resyncs=resyncs, offsets=offsets
+        )
 
     def _clean_run(self, arr: U8) -> U8 | None:
         """``arr`` as (N, length) frames if it is nothing but whole, good frames back to back, else None.
@@ -689,7 +695,7 @@ class BlockDecoder:
         self._skipping = False
         return frames
 
-    def _decoded(self, good: U8, *, frames: int, rejected: int, resyncs: int) -> DecodedBlock:
+    def _decoded(self, good: U8, *, frames: int, rejected: int, resyncs: int, offsets: I64) -> DecodedBlock:
         decoded = self.layout.decode_records(good)
         mask = self.layout.sequence_modulus - 1
         block = DecodedBlock(
@@ -701,6 +707,7 @@ class BlockDecoder:
             frames=frames,
             rejected=rejected,
             resyncs=resyncs,
+            stream_offset=offsets,
         )
         self.frames += frames
         self.rejected += rejected

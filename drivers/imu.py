@@ -162,11 +162,18 @@ class SampleTimebase:
         self._exact = True
         self._last_seq = None
 
-    def times(self, unwrapped: I64, arrival_ns: int, *, newest_ns: int | None = None) -> I64:
+    def times(
+        self,
+        unwrapped: I64,
+        arrival_ns: int,
+        *,
+        newest_ns: int | None = None,
+        silent_gap: NDArray[np.bool_] | None = None,
+    ) -> I64:
         """Times of a non-empty block of unwrapped counters whose newest sample arrived at ``arrival_ns``
-        (``newest_ns``: no sample of the block is later; see :meth:`_exact_times`)."""
+        (``newest_ns`` and ``silent_gap``: see :meth:`_exact_times`)."""
         if self._exact:
-            return self._exact_times(unwrapped, newest_ns)
+            return self._exact_times(unwrapped, newest_ns, silent_gap)
         self._fit(int(unwrapped[-1]), arrival_ns)
         assert self._anchor is not None
         anchor_ns, anchor_seq = self._anchor
@@ -179,10 +186,14 @@ class SampleTimebase:
         self._last_t_ns = int(t_ns[-1])
         return t_ns
 
-    def _exact_times(self, unwrapped: I64, newest_ns: int | None) -> I64:
+    def _exact_times(
+        self, unwrapped: I64, newest_ns: int | None, silent_gap: NDArray[np.bool_] | None
+    ) -> I64:
         """Times from the exact anchor. A counter that jumped forward by J (a firmware glitch: no sample
         is missing) would put every later sample J periods late; the writer's bound ``newest_ns`` shows
-        it, and the jump is placed at the block's largest counter step, where the anchor moves back."""
+        it. The jump is the latest counter step beyond the overrun with no bytes before it
+        (``silent_gap``; frames lost to corruption left their bytes, and their time passed), else the
+        block's largest step; from there on the anchor moves back."""
         assert self._anchor is not None
         anchor_ns, anchor_seq = self._anchor
         t_ns = anchor_ns + (unwrapped - anchor_seq) * self.period_ns
@@ -190,8 +201,13 @@ class SampleTimebase:
             jump = -(-(int(t_ns[-1]) - newest_ns) // self.period_ns)
             previous = unwrapped[0] - 1 if self._last_seq is None else self._last_seq
             steps = np.diff(unwrapped, prepend=previous)
-            # The latest of the largest steps: a jump of J is a step of J + 1.
-            at = int(steps.size - 1 - np.argmax(steps[::-1]))
+            if silent_gap is not None and (candidates := silent_gap & (steps > jump)).any():
+                # No frame was sent in that gap: the whole step beyond 1 is the jump (the bound alone
+                # may show less, when the block's last frames were lost).
+                at = int(np.flatnonzero(candidates)[-1])
+                jump = int(steps[at]) - 1
+            else:
+                at = int(steps.size - 1 - np.argmax(steps[::-1]))
             t_ns[at:] -= jump * self.period_ns
             self._anchor = (anchor_ns - jump * self.period_ns, anchor_seq)
             self.counter_jumps += 1
@@ -266,7 +282,9 @@ class _StreamCore:
         temperature_c: F64,
         status: I64,
         n_bytes: int,
+        silent_gap: NDArray[np.bool_] | None = None,
     ) -> None:
+        """``silent_gap[i]``: no bytes came between sample i and the one before (a serial stream)."""
         if self._failure is not None:
             return
         arrival_ns = self._clock.now_ns()
@@ -280,7 +298,12 @@ class _StreamCore:
                 raw_fn(raw)
             if unwrapped.size:
                 block = ImuBlock(
-                    t_ns=self._timebase.times(unwrapped, arrival_ns, newest_ns=self._newest_ns),
+                    t_ns=self._timebase.times(
+                        unwrapped,
+                        arrival_ns,
+                        newest_ns=self._newest_ns,
+                        silent_gap=None if silent_gap is None else silent_gap[keep],
+                    ),
                     seq=unwrapped,
                     gyro_dps=gyro_dps[keep],
                     accel_g=accel_g[keep],
@@ -344,6 +367,7 @@ class SerialImu(_StreamCore):
         self._pending: list[bytes] = []
         self._pending_bytes = 0
         self._read_bytes = 0
+        self._last_offset: int | None = None
 
     async def start(self) -> None:
         # pyserial opens the port O_NONBLOCK and puts it in raw mode; timeout=0 keeps reads non-blocking.
@@ -404,6 +428,15 @@ class SerialImu(_StreamCore):
         decoded = self._decoder.feed(data)
         self.counters.rejected += decoded.rejected
         self.counters.resyncs += decoded.resyncs
+        offsets = decoded.stream_offset
+        if offsets.size:
+            previous = np.empty_like(offsets)
+            previous[0] = offsets[0] if self._last_offset is None else self._last_offset + self.layout.length
+            previous[1:] = offsets[:-1] + self.layout.length
+            silent_gap = offsets - previous < self.layout.length
+            self._last_offset = int(offsets[-1])
+        else:
+            silent_gap = np.ones(0, bool)
         self._deliver(
             data,
             decoded.sequence,
@@ -412,6 +445,7 @@ class SerialImu(_StreamCore):
             decoded.temperature_c,
             decoded.status,
             len(data),
+            silent_gap,
         )
 
 

@@ -263,3 +263,19 @@ def test_exact_anchor_recovers_from_a_counter_jump_at_the_writers_bound() -> Non
     blind = SampleTimebase(200.0)
     blind.set_anchor(t0, 0)
     assert blind.times(np.array([164]), 0)[0] == t0 + 164 * period
+
+
+def test_a_jump_is_told_from_lost_frames_by_the_bytes_between() -> None:
+    base = SampleTimebase(200.0)
+    period = 5_000_000
+    t0 = 10 * NS_PER_S
+    base.set_anchor(t0, 0)
+    # Samples 0..99; 20 frames lost to garbage after sample 49 (their bytes came, their time passed);
+    # the counter jumps by 3 after sample 79 (no bytes, no time); the last 2 frames are lost too, so the
+    # writer's bound shows only 1 period of overrun.
+    true_index = np.concatenate((np.arange(0, 50), np.arange(70, 80), np.arange(80, 98)))
+    counters = np.concatenate((np.arange(0, 50), np.arange(70, 80), np.arange(83, 101)))
+    silent = np.ones(counters.size, bool)
+    silent[50] = False  # garbage bytes before the first sample after the loss
+    got = base.times(counters, 0, newest_ns=t0 + 99 * period, silent_gap=silent)
+    assert np.array_equal(got, t0 + true_index * period)
