@@ -15,8 +15,10 @@ import hashlib
 import io
 import json
 import math
+import multiprocessing
 import re
 from collections.abc import Iterable, Mapping, Sequence
+from concurrent.futures import ProcessPoolExecutor
 from dataclasses import dataclass, field, replace
 from datetime import UTC, datetime
 from pathlib import Path
@@ -365,8 +367,9 @@ def _load_noise_record(data: CampaignData, path: Path, noise: dict[str, Any]) ->
     data.noise_result = analyse_noise(gyro_array, accel_array, NS_PER_S / period_ns)
 
 
-def load_campaign(campaign_dir: str | Path) -> CampaignData:
-    """Read every input the report uses; never raises for a missing or unreadable one (see ``notes``)."""
+def load_campaign(campaign_dir: str | Path, *, recordings: bool = True) -> CampaignData:
+    """Read every input the report uses; never raises for a missing or unreadable one (see ``notes``).
+    ``recordings=False`` leaves out the segment files (the slow part)."""
     data = CampaignData(Path(campaign_dir))
     data.calibration = _read_json(
         data,
@@ -387,7 +390,8 @@ def load_campaign(campaign_dir: str | Path) -> CampaignData:
         for point in (truth_points or {}).get("points") or []:
             if isinstance(point, dict) and isinstance(point.get("index"), int):
                 data.truth_points[point["index"]] = point
-    _load_recordings(data)
+    if recordings:
+        _load_recordings(data)
     return data
 
 
@@ -1282,8 +1286,29 @@ def _timeline_start(data: CampaignData) -> int | None:
     return min(candidates) if candidates else None
 
 
-def build_context(data: CampaignData) -> dict[str, Any]:
-    """Everything the template shows, as plain values (the template only lays it out)."""
+def _model_plots(data: CampaignData, model: TemperatureModel) -> tuple[list[Plot], list[Plot]]:
+    """The coefficient and residual plots: calibration.json and the truth only, no recordings."""
+    points = sorted(data.points, key=lambda p: int(p.get("index", 0)))
+    truth = data.truth if data.dry_run else None
+    truth_points = data.truth_points if data.dry_run else {}
+    plots = [coefficient_plot(f, model, points, truth, truth_points) for f in FAMILIES]
+    residual_plots = [residual_plot(sensor, model, points, truth) for sensor in ("gyro", "accel")]
+    return plots, residual_plots
+
+
+def _model_plots_of(data: CampaignData) -> tuple[list[Plot], list[Plot]] | None:
+    try:
+        model = TemperatureModel.from_json((data.calibration or {}).get("temperature_model") or {})
+    except (ValueError, KeyError, TypeError):
+        return None  # build_context notes why
+    return _model_plots(data, model)
+
+
+def build_context(
+    data: CampaignData, *, model_plots: tuple[list[Plot], list[Plot]] | None = None
+) -> dict[str, Any]:
+    """Everything the template shows, as plain values (the template only lays it out); ``model_plots``
+    may come drawn already (see :func:`render_report`)."""
     calibration = data.calibration
     procedure = data.procedure or {}
     station = data.station or {}
@@ -1333,10 +1358,7 @@ def build_context(data: CampaignData) -> dict[str, Any]:
     if model is not None and calibration is not None:
         model_table = model_rows(calibration, data.procedure)
         validation_table = validation_rows(calibration) if model_quality.get("validation_points") else []
-        truth = data.truth if data.dry_run else None
-        truth_points = data.truth_points if data.dry_run else {}
-        plots = [coefficient_plot(f, model, points, truth, truth_points) for f in FAMILIES]
-        residual_plots = [residual_plot(sensor, model, points, truth) for sensor in ("gyro", "accel")]
+        plots, residual_plots = model_plots if model_plots is not None else _model_plots(data, model)
     timeline = None
     timeline_start = _timeline_start(data)
     if timeline_start is not None:
@@ -1448,9 +1470,20 @@ def _environment() -> jinja2.Environment:
 
 
 def render_report(campaign_dir: str | Path) -> str:
-    """The report of the campaign in ``campaign_dir`` as one self-contained HTML page."""
-    data = load_campaign(campaign_dir)
-    context = build_context(data)
+    """The report of the campaign in ``campaign_dir`` as one self-contained HTML page.
+
+    The model plots need only calibration.json and the truth, so a forked process draws them while
+    this one reads the recordings (the two longest parts, on the two cores of a lab PC)."""
+    data = load_campaign(campaign_dir, recordings=False)
+    model_plots = None
+    if data.calibration is not None:
+        with ProcessPoolExecutor(max_workers=1, mp_context=multiprocessing.get_context("fork")) as pool:
+            drawing = pool.submit(_model_plots_of, data)
+            _load_recordings(data)
+            model_plots = drawing.result()
+    else:
+        _load_recordings(data)
+    context = build_context(data, model_plots=model_plots)
     return _environment().get_template(TEMPLATE_NAME).render(**context)
 
 
