@@ -68,7 +68,7 @@ MAX_POSE_ATTEMPTS = 5
 AT_RATE_TIMEOUT_S = 120.0
 TURN_TIMEOUT_FACTOR = 1.5
 CHECK_S = 1.0
-VIRTUAL_CHECK_S = 10.0
+VIRTUAL_CHECK_S = 60.0
 MOVE_TIMEOUT_S = 300.0
 STOP_TIMEOUT_S = 120.0
 CHAMBER_POLL_DURING_SEGMENTS_S = 10.0
@@ -220,8 +220,9 @@ class Engine:
         self._stop_requested: str | None = None
         self._table_condition: Callable[[TableState], bool] | None = None
         self._table_polls = 0
-        # How often a long wait looks up (progress, timeouts); polls wake it for what it waits for. On
-        # the virtual clock each look costs the world a catch-up, and nobody watches a bar move.
+        # How often a long wait looks up (progress, timeouts, a soak's criteria); polls wake it for what
+        # it waits for. On the virtual clock each look costs the world a catch-up of the IMU stream and
+        # nobody watches a bar move: a soak there is judged every minute instead of every chamber poll.
         self._check_s = VIRTUAL_CHECK_S if self.clock.virtual else CHECK_S
         self._pose: str | None = None
         self._pose_verified = False
@@ -675,7 +676,8 @@ class Engine:
         self._complete(rec)
 
     async def _wait_stable(self, monitor: SoakMonitor, what: str) -> None:
-        poll_s = min(self.station.chamber.poll_period_s, 10.0)
+        # At each chamber poll in a lab; on the virtual clock at each look (see _check_s).
+        poll_s = max(min(self.station.chamber.poll_period_s, 10.0), self._check_s)
         while True:
             await self._wait(poll_s)
             status = monitor.status()

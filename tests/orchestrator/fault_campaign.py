@@ -34,9 +34,9 @@ SIGMA_BOUND = 4.0
 
 # Fault-free timeline of procedures/faults.yaml with SEED (seconds after EPOCH_NS): step -> (start, end).
 TIMELINE_S = {
-    "p0/+X/rate+30/1": (1455.0, 1486.8),
-    "p0/+Y/rate-30/1": (1700.2, 1733.5),
-    "p0/+Z/rate+30/1": (1881.8, 1913.6),
+    "p0/+X/rate+30/1": (1535.0, 1566.8),
+    "p0/+Y/rate-30/1": (1830.2, 1863.5),
+    "p0/+Z/rate+30/1": (2061.8, 2093.6),
 }
 
 

@@ -13,6 +13,7 @@ from orchestrator.mcapio import read_channel
 from orchestrator.simlab import LabFaults, ScheduledFault
 from simulators.faults import FaultDecision, FaultPlan
 from tests.orchestrator.fault_campaign import (
+    TIMELINE_S,
     LabAfter,
     LabRun,
     assert_no_command_repeated,
@@ -61,11 +62,13 @@ def lossy(tmp_path_factory: pytest.TempPathFactory) -> LabRun:
     # lasts for a rate segment's worth of table traffic and several minutes of chamber polls (one
     # every 10 s).
     late = LINK_TIMEOUT_S + 0.3
-    chamber = LateReplies(4, late, at_s(1500.0), 2).drop_replies(
-        0.05, start_ns=at_s(1450.0), end_ns=at_s(1850.0)
+    # From just before the first rate segment (fault-free timeline).
+    first_s = TIMELINE_S["p0/+X/rate+30/1"][0] - 5.0
+    chamber = LateReplies(4, late, at_s(first_s + 50.0), 2).drop_replies(
+        0.05, start_ns=at_s(first_s), end_ns=at_s(first_s + 400.0)
     )
-    table = LateReplies(3, late, at_s(1700.0), 2).drop_replies(
-        0.05, start_ns=at_s(1450.0), end_ns=at_s(1475.0)
+    table = LateReplies(3, late, at_s(first_s + 250.0), 2).drop_replies(
+        0.05, start_ns=at_s(first_s), end_ns=at_s(first_s + 25.0)
     )
     run, _, _ = run_campaign(
         tmp_path_factory.mktemp("lossy") / "campaign", LabFaults(chamber=chamber, table=table)
