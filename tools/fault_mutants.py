@@ -182,6 +182,8 @@ MUTANTS = (
         (
             f"{DEVICES}::test_an_estop_mid_segment_stops_and_leaves_the_chamber_safe",
             f"{DEVICES}::test_a_drive_fault_in_the_resumed_campaign_stops_it_again",
+            "tests/orchestrator/test_watchdog_sigstop.py::test_frozen_run_is_stopped_by_the_table_watchdog_"
+            "and_resumes",
         ),
     ),
     Mutant(
