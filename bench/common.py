@@ -64,3 +64,8 @@ def print_results(title: str, results: Sequence[Result]) -> None:
     """Print a titled, dated table (used by each benchmark's ``__main__``)."""
     print(f"{title} — {datetime.now(UTC):%Y-%m-%d %H:%M} UTC")
     print(format_table(results))
+
+
+def exit_code(results: Sequence[Result]) -> int:
+    """1 if any figure missed its target, else 0 (what each benchmark's ``main`` returns)."""
+    return 1 if any(r.passed is False for r in results) else 0

@@ -19,7 +19,7 @@ from pathlib import Path
 if __package__ in (None, ""):
     sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
-from bench.common import Result, print_results
+from bench.common import Result, exit_code, print_results
 from orchestrator.journal import Journal
 
 NS_PER_S = 1_000_000_000
@@ -85,7 +85,7 @@ def main(argv: list[str] | None = None) -> int:
     args = parser.parse_args(argv)
     results = measure(args.procedure, args.seed)
     print_results("dry-run benchmark", results)
-    return 1 if any(r.passed is False for r in results) else 0
+    return exit_code(results)
 
 
 if __name__ == "__main__":

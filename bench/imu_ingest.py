@@ -23,7 +23,7 @@ import numpy as np
 if __package__ in (None, ""):
     sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
-from bench.common import Result, print_results
+from bench.common import Result, exit_code, print_results
 from drivers.frames import BlockDecoder, encode_frames, load_layout
 from drivers.imu import SampleTimebase, SequenceUnwrapper
 from orchestrator.recorder import PROCEDURE_METADATA_KEYS, STATION_METADATA_KEYS, SegmentWriter
@@ -105,7 +105,7 @@ def main(argv: list[str] | None = None) -> int:
     args = parser.parse_args(argv)
     results = measure(args.frames)
     print_results("IMU ingest benchmark", results)
-    return 1 if any(r.passed is False for r in results) else 0
+    return exit_code(results)
 
 
 if __name__ == "__main__":

@@ -21,7 +21,7 @@ from pathlib import Path
 if __package__ in (None, ""):
     sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
-from bench.common import Result, print_results
+from bench.common import Result, exit_code, print_results
 from drivers.chamber import ModbusChamber
 from drivers.clock import VirtualClock
 from drivers.modbus import ModbusLink
@@ -102,7 +102,7 @@ def main(argv: list[str] | None = None) -> int:
     args = parser.parse_args(argv)
     results = measure(args.count)
     print_results("Modbus round-trip benchmark", results)
-    return 1 if any(r.passed is False for r in results) else 0
+    return exit_code(results)
 
 
 if __name__ == "__main__":

@@ -260,9 +260,13 @@ class _StreamCore:
     async def wait_for_bytes(self, n: int, *, newest_ns: int | None = None) -> None:
         self._newest_ns = newest_ns
         try:
+            self._hand_on_held(n)
             await self._wait_for_bytes(n)
         finally:
             self._newest_ns = None
+
+    def _hand_on_held(self, n: int) -> None:
+        """A transport that holds read bytes back hands them on here when the barrier needs them."""
 
     async def _wait_for_bytes(self, n: int) -> None:
         if self._handed_bytes >= n:
@@ -386,14 +390,9 @@ class SerialImu(_StreamCore):
         port.close()
         self._fail(ConnectionError(f"{self.port_path}: IMU source stopped"))
 
-    async def wait_for_bytes(self, n: int, *, newest_ns: int | None = None) -> None:
-        self._newest_ns = newest_ns
-        try:
-            if self._read_bytes >= n > self._handed_bytes:
-                self._flush()
-            await self._wait_for_bytes(n)
-        finally:
-            self._newest_ns = None
+    def _hand_on_held(self, n: int) -> None:
+        if self._read_bytes >= n > self._handed_bytes:
+            self._flush()
 
     def _on_readable(self) -> None:
         assert self._serial is not None

@@ -263,11 +263,17 @@ class Engine:
 
     def _on_imu_raw(self, data: bytes) -> None:
         rec = self._recording
-        if rec is not None and rec.full_rate and self._record_raw and not rec.failed:
-            try:
-                rec.writer.write_raw(self.clock.now_ns(), data)
-            except RecorderError as exc:
-                self._recording_failed(rec, exc)
+        if rec is not None and rec.full_rate and self._record_raw:
+            self._record(rec, rec.writer.write_raw, self.clock.now_ns(), data)
+
+    def _record(self, rec: _Recording | None, write: Callable[..., None], *args: Any) -> None:
+        """One write to the segment file being recorded, unless there is none or it already failed."""
+        if rec is None or rec.failed:
+            return
+        try:
+            write(*args)
+        except RecorderError as exc:
+            self._recording_failed(rec, exc)
 
     def _recording_failed(self, rec: _Recording, exc: RecorderError) -> None:
         # Raised in a listener or a poll, the error would end the IMU stream or the poll timer; kept
@@ -286,13 +292,9 @@ class Engine:
         self._last_table = state
         self._table_polls += 1
         rec = self._recording
-        if rec is not None and not rec.failed:
-            try:
-                rec.writer.write_table_state(
-                    state.t_ns, state.angle_deg, state.rate_dps, state.status, state.fault
-                )
-            except RecorderError as exc:
-                self._recording_failed(rec, exc)
+        if rec is not None:
+            write = rec.writer.write_table_state
+            self._record(rec, write, state.t_ns, state.angle_deg, state.rate_dps, state.status, state.fault)
         if state.estop or state.faulted:
             estop = " (e-stop)" if state.estop else ""
             self._set_fault(DeviceFault(f"rate table fault {_fault_name(state.fault)}{estop}"))
@@ -308,12 +310,8 @@ class Engine:
         self._last_chamber = state
         rec = self._recording
         if rec is not None and not rec.failed:
-            try:
-                rec.writer.write_chamber_state(
-                    state.t_ns, state.air_c, state.setpoint_c, state.mode, state.alarm
-                )
-            except RecorderError as exc:
-                self._recording_failed(rec, exc)
+            write = rec.writer.write_chamber_state
+            self._record(rec, write, state.t_ns, state.air_c, state.setpoint_c, state.mode, state.alarm)
             if rec.soak is not None:
                 rec.soak.add_chamber(state.t_ns, state.air_c, state.setpoint_c)
         if state.alarm:

@@ -96,6 +96,7 @@ class TableServer:
         inputs = [f for f in self.map.regmap.fields.values() if f.table == "input"]
         self._valid_holding = frozenset(a for f in holding for a in range(f.address, f.end))
         self._valid_input = frozenset(a for f in inputs for a in range(f.address, f.end))
+        self._mapped_spans: dict[tuple[str, int, int], bool] = {}
         # The input table from address 0, one struct call per poll; a field of the map this controller
         # has no value for reads 0.
         self._input_block = RegisterBlock(inputs, 0, max(f.end for f in inputs))
@@ -209,9 +210,17 @@ class TableServer:
 
     # -- Modbus ---------------------------------------------------------------------------------------
 
+    def _mapped(self, table: Table, address: int, count: int) -> bool:
+        # The same spans arrive at every poll: each is checked once.
+        key = (table, address, count)
+        known = self._mapped_spans.get(key)
+        if known is None:
+            valid = self._valid_input if table == "input" else self._valid_holding
+            known = self._mapped_spans[key] = all(a in valid for a in range(address, address + count))
+        return known
+
     def read_registers(self, table: Table, address: int, count: int) -> list[int] | ExcCodes:
-        valid = self._valid_input if table == "input" else self._valid_holding
-        if not all(a in valid for a in range(address, address + count)):
+        if not self._mapped(table, address, count):
             return ExcCodes.ILLEGAL_ADDRESS
         t_ns = self.clock.now_ns()
         self._check_watchdog(t_ns)
@@ -220,7 +229,7 @@ class TableServer:
         return self._holding[address : address + count]
 
     def write_registers(self, address: int, values: list[int]) -> ExcCodes | None:
-        if not all(a in self._valid_holding for a in range(address, address + len(values))):
+        if not self._mapped("holding", address, len(values)):
             return ExcCodes.ILLEGAL_ADDRESS
         t_ns = self.clock.now_ns()
         self._check_watchdog(t_ns)
