@@ -83,9 +83,13 @@ class Running:
             self.lines.append(line.rstrip("\n"))
 
     def wait_until(
-        self, condition: Callable[[], bool], what: str, timeout_s: float = PROCESS_TIMEOUT_S
+        self,
+        condition: Callable[[], bool],
+        what: str,
+        timeout_s: float = PROCESS_TIMEOUT_S,
+        poll_s: float = 0.01,
     ) -> None:
-        """Poll ``condition`` every 10 ms until it holds; fail if the process ends first."""
+        """Poll ``condition`` every ``poll_s`` until it holds; fail if the process ends first."""
         deadline = time.monotonic() + timeout_s
         while not condition():
             if self.process.poll() is not None:
@@ -96,7 +100,21 @@ class Running:
             if time.monotonic() > deadline:
                 self.kill()
                 raise AssertionError(f"timed out waiting for {what}")
-            time.sleep(0.01)
+            time.sleep(poll_s)
+
+    def freeze_when(self, condition: Callable[[], bool], what: str) -> None:
+        """Stop the process (SIGSTOP) at a moment ``condition`` holds, checked again once it is frozen.
+
+        A dry-run passes through a state in milliseconds, faster than a poll sees reliably; a state seen
+        while the process runs may be gone by the time a signal lands. Frozen, what the files and the
+        journal say no longer moves, so the caller kills at a moment it has verified.
+        """
+        while True:
+            self.wait_until(condition, what, poll_s=0.001)
+            self.signal(signal.SIGSTOP)
+            if condition():
+                return
+            self.signal(signal.SIGCONT)
 
     def signal(self, signum: int) -> None:
         os.kill(self.process.pid, signum)

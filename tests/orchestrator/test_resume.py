@@ -91,15 +91,20 @@ def test_kill_during_a_soak(tmp_path: Path, reference: Path) -> None:
 
 def test_kill_during_a_rate_segment(tmp_path: Path, reference: Path) -> None:
     out = tmp_path / "campaign"
-    step = "p1/+Z/rate+60/1"
-    part = out / "data" / f"{segment_file_stem(step)}.mcap.part"
-    run = start_dry_run(out)
-    run.wait_until(lambda: step in running_steps(out), f"{step} to start")
+    # Any rate segment after the first point: one lasts tens of milliseconds of wall time.
+    parts = {
+        step: out / "data" / f"{segment_file_stem(step)}.mcap.part"
+        for step in PLAN_IDS
+        if "/rate" in step and not step.startswith("p0/")
+    }
     # A flushed chunk: the segment is well under way, the table turning.
-    run.wait_until(wait_for_file_size(part, 16 * 1024), f"{part.name} to grow")
+    grown = {step: wait_for_file_size(part, 16 * 1024) for step, part in parts.items()}
+    run = start_dry_run(out)
+    run.freeze_when(lambda: any(check() for check in grown.values()), "a rate segment under way")
+    step = next(step for step, check in grown.items() if check())
     run.kill()
     resume_and_check(out, reference, step)
-    assert (out / "data" / "incomplete" / part.name).is_file()
+    assert (out / "data" / "incomplete" / parts[step].name).is_file()
 
 
 def test_kill_while_waiting_for_the_operator(tmp_path: Path, reference: Path) -> None:
