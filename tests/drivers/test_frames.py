@@ -10,6 +10,7 @@ from hypothesis import strategies as st
 
 from drivers.config import ConfigError
 from drivers.frames import (
+    _CRC_PAIR_MIN_ROWS,
     BlockDecoder,
     FrameLayout,
     crc8,
@@ -48,6 +49,17 @@ def test_crc32_matches_an_independent_implementation_row_by_row() -> None:
     rows = rng.integers(0, 256, (50, 32), np.uint8)
     expected = [crc32_mpeg2_reference(row.tobytes()) for row in rows]
     assert crc32_mpeg2(rows).tolist() == expected
+
+
+@pytest.mark.parametrize("length", [2, 9, 36])
+def test_crc_of_a_large_block_matches_the_row_by_row_value(length: int) -> None:
+    # From _CRC_PAIR_MIN_ROWS rows on, the CRC goes two byte positions at a time.
+    rng = np.random.default_rng(length)
+    rows = rng.integers(0, 256, (_CRC_PAIR_MIN_ROWS + 3, length), np.uint8)
+    expected = [crc32_mpeg2_reference(row.tobytes()) for row in rows]
+    assert crc32_mpeg2(rows).tolist() == expected
+    by_row = [int(crc8(row[None, :], poly=0x07, init=0x52)[0]) for row in rows]
+    assert crc8(rows, poly=0x07, init=0x52).tolist() == by_row
 
 
 def sim_samples(n: int, seed: int = 0) -> tuple[np.ndarray, ...]:
