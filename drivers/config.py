@@ -63,6 +63,14 @@ PathKey = tuple[str | int, ...]
 class _LineLoader(yaml.SafeLoader):
     """SafeLoader that remembers the line of every mapping key and sequence item."""
 
+    def construct_object(self, node: yaml.Node, deep: bool = False) -> Any:
+        try:
+            return super().construct_object(node, deep=deep)
+        except (ValueError, OverflowError) as exc:
+            # PyYAML resolves "0b_" as an int, "2026-13-01" as a date, and then fails to build them.
+            line = node.start_mark.line + 1
+            raise ConfigError(self.name, line, "", f"{node.value!r} cannot be read: {exc}") from None
+
 
 def _construct_mapping(loader: _LineLoader, node: yaml.MappingNode) -> dict[Any, Any]:
     loader.flatten_mapping(node)

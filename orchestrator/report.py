@@ -248,7 +248,8 @@ def _read_yaml(data: CampaignData, name: str, why: str) -> tuple[dict[str, Any] 
         return None, None
     try:
         obj = yaml.safe_load(text)
-    except yaml.YAMLError as error:
+    except (yaml.YAMLError, ValueError, OverflowError) as error:
+        # ValueError: a scalar PyYAML resolves but cannot build ("0b_", "2026-13-01").
         data.notes.append(f"{name}: not valid YAML: {str(error).splitlines()[0]}")
         return None, text
     if not isinstance(obj, dict):

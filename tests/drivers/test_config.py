@@ -150,6 +150,16 @@ def test_format_field() -> None:
     assert format_field(("rates_dps", 2)) == "rates_dps[2]"
 
 
+@pytest.mark.parametrize(
+    ("text", "line", "value"),
+    [("0b_", 1, "'0b_'"), ("a: 1\nb: 2026-13-01\n", 2, "'2026-13-01'"), ("x: [1, 0x_]", 1, "'0x_'")],
+)
+def test_a_scalar_yaml_resolves_but_cannot_build_is_a_config_error(text: str, line: int, value: str) -> None:
+    with pytest.raises(ConfigError) as caught:
+        parse_yaml(text, name="dev.yaml")
+    assert str(caught.value).startswith(f"dev.yaml:{line}: {value} cannot be read")
+
+
 _YAMLISH = st.text(
     alphabet=st.sampled_from(list("abnmeiport_:-[]{},.'\"#&*!|>%@`0123456789 \n\t")), max_size=120
 )
