@@ -301,18 +301,20 @@ class _StreamCore:
             for raw_fn in self._raw_listeners:
                 raw_fn(raw)
             if unwrapped.size:
+                # Nearly always every sample is kept: no copies then.
+                if unwrapped.size < keep.size:
+                    gyro_dps, accel_g = gyro_dps[keep], accel_g[keep]
+                    temperature_c, status = temperature_c[keep], status[keep]
+                    silent_gap = None if silent_gap is None else silent_gap[keep]
                 block = ImuBlock(
                     t_ns=self._timebase.times(
-                        unwrapped,
-                        arrival_ns,
-                        newest_ns=self._newest_ns,
-                        silent_gap=None if silent_gap is None else silent_gap[keep],
+                        unwrapped, arrival_ns, newest_ns=self._newest_ns, silent_gap=silent_gap
                     ),
                     seq=unwrapped,
-                    gyro_dps=gyro_dps[keep],
-                    accel_g=accel_g[keep],
-                    temperature_c=temperature_c[keep],
-                    status=status[keep],
+                    gyro_dps=gyro_dps,
+                    accel_g=accel_g,
+                    temperature_c=temperature_c,
+                    status=status,
                 )
                 for fn in self._listeners:
                     fn(block)

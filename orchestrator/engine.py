@@ -124,18 +124,47 @@ class _TraceBins:
             return done
         seconds = block.t_ns // NS_PER_S
         boundaries = np.flatnonzero(np.diff(seconds)) + 1
-        starts = np.concatenate(([0], boundaries))
-        ends = np.concatenate((boundaries, [len(block)]))
-        for lo, hi in zip(starts.tolist(), ends.tolist(), strict=True):
-            second = int(seconds[lo])
-            if self._second is not None and second != self._second and self._n:
-                done.append(self._emit())
-            self._second = second
-            self._sum_gyro += block.gyro_dps[lo:hi].sum(axis=0)
-            self._sum_accel += block.accel_g[lo:hi].sum(axis=0)
-            self._sum_temp += float(block.temperature_c[lo:hi].sum())
-            self._n += hi - lo
+        starts = np.concatenate(([0], boundaries)).tolist()
+        ends = [*starts[1:], len(block)]
+        whole = range(1, len(starts) - 1)
+        lengths = {ends[i] - starts[i] for i in whole}
+        if len(lengths) == 1:
+            # A minute of samples in one block (a dry-run's soak): its whole seconds at once, summed in the
+            # same order as one second at a time (a reshape keeps each second's sum as it was).
+            (length,) = lengths
+            lo, hi = starts[1], ends[-2]
+            self._add_run(block, seconds, starts[0], ends[0], done)
+            done.append(self._emit())
+            gyro = block.gyro_dps[lo:hi].reshape(-1, length, 3).sum(axis=1) / length
+            accel = block.accel_g[lo:hi].reshape(-1, length, 3).sum(axis=1) / length
+            temps = (block.temperature_c[lo:hi].reshape(-1, length).sum(axis=1) / length).tolist()
+            firsts = seconds[lo:hi:length].tolist()
+            done.extend(
+                (second * NS_PER_S, gyro[k], accel[k], temps[k], length) for k, second in enumerate(firsts)
+            )
+            self._add_run(block, seconds, starts[-1], ends[-1], done)
+            return done
+        for lo, hi in zip(starts, ends, strict=True):
+            self._add_run(block, seconds, lo, hi, done)
         return done
+
+    def _add_run(
+        self,
+        block: ImuBlock,
+        seconds: np.ndarray,
+        lo: int,
+        hi: int,
+        done: list[tuple[int, np.ndarray, np.ndarray, float, int]],
+    ) -> None:
+        """Samples ``lo:hi`` of ``block``, all in one second."""
+        second = int(seconds[lo])
+        if self._second is not None and second != self._second and self._n:
+            done.append(self._emit())
+        self._second = second
+        self._sum_gyro += block.gyro_dps[lo:hi].sum(axis=0)
+        self._sum_accel += block.accel_g[lo:hi].sum(axis=0)
+        self._sum_temp += float(block.temperature_c[lo:hi].sum())
+        self._n += hi - lo
 
     def _emit(self) -> tuple[int, np.ndarray, np.ndarray, float, int]:
         assert self._second is not None
