@@ -333,31 +333,59 @@ def _from_registers(registers: Sequence[int], field: RegisterField) -> bytes:
 
 def raw_value(field: RegisterField, value: float | int | str) -> int | float:
     """The raw (unscaled) number that represents engineering ``value``; ValueError if it cannot."""
+    return _raw_encoder(field)(value)
+
+
+def _raw_encoder(field: RegisterField) -> Callable[[float | int | str], int | float]:
+    """:func:`raw_value` of one field, its checks and scale worked out once: a register block (the
+    simulated table's snapshot) encodes a dozen fields at every 10 Hz poll."""
+    name = field.name
     if field.type == "enum":
         assert field.enum is not None
-        if isinstance(value, str):
-            if value not in field.enum:
-                raise ValueError(f"{field.name}: {value!r} is not one of {', '.join(field.enum)}")
-            return field.enum[value]
-        if isinstance(value, bool) or value not in field.enum.values():
-            raise ValueError(f"{field.name}: raw value {value!r} is not in its enum table")
-        return int(value)
-    if isinstance(value, str | bool):
-        raise ValueError(f"{field.name}: expected a number, got {value!r}")
-    if not math.isfinite(value):
-        raise ValueError(f"{field.name}: {value!r} is not a finite number")
-    if field.minimum is not None and value < field.minimum:
-        raise ValueError(f"{field.name}: {value:g} is below the minimum {field.minimum:g}")
-    if field.maximum is not None and value > field.maximum:
-        raise ValueError(f"{field.name}: {value:g} is above the maximum {field.maximum:g}")
+        names = dict(field.enum)
+        raws = set(names.values())
+
+        def enum_raw(value: float | int | str) -> int:
+            if isinstance(value, str):
+                if value not in names:
+                    raise ValueError(f"{name}: {value!r} is not one of {', '.join(names)}")
+                return names[value]
+            if isinstance(value, bool) or value not in raws:
+                raise ValueError(f"{name}: raw value {value!r} is not in its enum table")
+            return int(value)
+
+        return enum_raw
+    minimum, maximum, scale = field.minimum, field.maximum, field.scale
+    divisor = _decimal_divisor(scale)
+
+    def checked(value: float | int | str) -> float | int:
+        if isinstance(value, str | bool):
+            raise ValueError(f"{name}: expected a number, got {value!r}")
+        if not math.isfinite(value):
+            raise ValueError(f"{name}: {value!r} is not a finite number")
+        if minimum is not None and value < minimum:
+            raise ValueError(f"{name}: {value:g} is below the minimum {minimum:g}")
+        if maximum is not None and value > maximum:
+            raise ValueError(f"{name}: {value:g} is above the maximum {maximum:g}")
+        return value
+
+    def unscaled(number: float | int) -> float:
+        return number * divisor if divisor else number / scale
+
     if field.type in ("f32", "f64"):
-        return float(_unscale(value, field.scale))
-    # Integers stay integers: a u64 counter is beyond float precision.
-    raw = value if isinstance(value, int) and field.scale == 1.0 else round(_unscale(value, field.scale))
+        return lambda value: float(unscaled(checked(value)))
     low, high = _INTEGER_RANGE[field.type]
-    if not low <= raw <= high:
-        raise ValueError(f"{field.name}: {value!r} does not fit a {field.type} (raw {raw})")
-    return raw
+    kind = field.type
+
+    def integer_raw(value: float | int | str) -> int:
+        number = checked(value)
+        # Integers stay integers: a u64 counter is beyond float precision.
+        raw = number if isinstance(number, int) and scale == 1.0 else round(unscaled(number))
+        if not low <= raw <= high:
+            raise ValueError(f"{name}: {value!r} does not fit a {kind} (raw {raw})")
+        return raw
+
+    return integer_raw
 
 
 def encode_field(field: RegisterField, value: float | int | str) -> list[int]:
@@ -415,11 +443,6 @@ def _scale(raw: float, scale: float) -> float:
     return raw / divisor if divisor else raw * scale
 
 
-def _unscale(value: float, scale: float) -> float:
-    divisor = _decimal_divisor(scale)
-    return value * divisor if divisor else value / scale
-
-
 class RegisterBlock:
     """Fields read or written together in one request (``count`` registers from ``address``), coded by
     one struct call each way: the rate table's snapshot is decoded at 10 Hz all campaign long.
@@ -456,6 +479,7 @@ class RegisterBlock:
             self._struct = struct.Struct(">" + "".join(codes))
             self._order = None if order == list(range(count)) else order
         self._decoders = [_raw_decoder(f) for f in self.fields]
+        self._encoders = [_raw_encoder(f) for f in self.fields]
 
     def decode(self, registers: Sequence[int]) -> dict[str, float | int | str]:
         """The engineering value of every field from the block's ``count`` registers (ValueError on a
@@ -486,7 +510,10 @@ class RegisterBlock:
                     span = slice(f.address - self.address, f.end - self.address)
                     registers[span] = encode_field(f, values[f.name])
             return registers
-        raws = [raw_value(f, values[f.name]) if f.name in values else 0 for f in self.fields]
+        raws = [
+            encode(values[f.name]) if f.name in values else 0
+            for f, encode in zip(self.fields, self._encoders, strict=True)
+        ]
         try:
             data = self._struct.pack(*raws)
         except (struct.error, OverflowError):
