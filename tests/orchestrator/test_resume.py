@@ -9,9 +9,7 @@ test kills one ``fogcal dry-run`` subprocess and resumes it with ``fogcal resume
 from __future__ import annotations
 
 import shutil
-import signal
 import subprocess
-from collections.abc import Callable
 from pathlib import Path
 
 import pytest
@@ -135,27 +133,18 @@ def test_kill_while_waiting_for_the_operator(tmp_path: Path, reference: Path) ->
     resume_and_check(out, reference, waiting[0])
 
 
-def started(run: Running, marker: str, seen: int) -> Callable[[], bool]:
-    return lambda: any(marker in line for line in run.lines[seen:])
-
-
 def test_kill_during_a_fit(tmp_path: Path, reference: Path) -> None:
     out = tmp_path / "campaign"
+    fits = {step for step in PLAN_IDS if step.endswith("/fit") and not step.startswith("p0/")}
+
+    def fitting() -> set[str]:
+        return fits & set(running_steps(out))
+
     run = start_dry_run(out)
-    killed: str | None = None
-    seen = 0
-    for fit_id in ("p1/fit", "p2/fit"):
-        run.wait_until(started(run, f"] {fit_id} (fit)", seen), f"{fit_id} to start")
-        # Frozen the instant the fit starts, then killed if it is still fitting (a fit takes a fraction
-        # of a second: if this one finished first, the next point's fit is the target).
-        run.signal(signal.SIGSTOP)
-        if step_states(out).get(fit_id) == "running":
-            killed = fit_id
-            run.kill()
-            break
-        seen = len(run.lines)
-        run.signal(signal.SIGCONT)
-    assert killed is not None, "no fit was caught running"
+    # A fit of the short campaign takes milliseconds: frozen the moment the journal shows one running.
+    run.freeze_when(lambda: bool(fitting()), "a fit after point 0 to be running")
+    (killed,) = fitting()
+    run.kill()
     resume_and_check(out, reference, killed)
 
 
