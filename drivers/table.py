@@ -105,6 +105,11 @@ class TableError(Exception):
     """The table could not be reached, refused a command or did not follow it; the message is one line."""
 
 
+class TableControllerFrozen(TableError):
+    """The table answers, but its controller's heartbeat counter stands still: it no longer acts on
+    anything, commands included (a table that was turning turns on)."""
+
+
 class TableCommandRejected(TableError):
     """The table answered a command with a refusal (Modbus exception or a rejected command result)."""
 
@@ -368,6 +373,8 @@ class ModbusRateTable:
         self._heartbeat: Timer | None = None
         self._clock_mapper = DeviceClockMapper()
         self._connected = False
+        # The controller's tick counter: (value, campaign ns it was first read, campaign ns last read).
+        self._device_beat: tuple[int, int, int] | None = None
 
     # -- connection -------------------------------------------------------------------------------
 
@@ -480,6 +487,8 @@ class ModbusRateTable:
         # Every reading refreshes the acknowledged sequence, so a command after another host's (or an
         # earlier session's) still gets a new number.
         self._ack = int(snapshot["ack_sequence"])
+        if "device_heartbeat" in snapshot:
+            self._check_controller_beat(int(snapshot["device_heartbeat"]), received_ns)
         if "device_time_us" in snapshot:
             t_ns = self._clock_mapper.to_campaign_ns(int(snapshot["device_time_us"]), sent_ns, received_ns)
         else:
@@ -494,6 +503,23 @@ class ModbusRateTable:
             commanded_rate_dps=float(snapshot.get("commanded_rate_dps", 0.0)),
         )
         return snapshot, state
+
+    def _check_controller_beat(self, beat: int, now_ns: int) -> None:
+        """TableControllerFrozen once the controller's heartbeat counter has stood still for longer than
+        the watchdog timeout (what the controller itself allows the host). Readings further apart than
+        that start afresh: a 16-bit tick counter may have come round to the same value between them."""
+        limit_ns = round(self.watchdog_timeout_s * 1e9)
+        last = self._device_beat
+        if last is None or beat != last[0] or now_ns - last[2] > limit_ns:
+            self._device_beat = (beat, now_ns, now_ns)
+            return
+        self._device_beat = (beat, last[1], now_ns)
+        still_s = (now_ns - last[1]) / 1e9
+        if still_s > self.watchdog_timeout_s:
+            raise TableControllerFrozen(
+                f"rate table: controller frozen: its heartbeat has stood at {beat} for {still_s:.1f} s "
+                "while it still answers; it may be turning and will not obey a stop: use the e-stop"
+            )
 
     def _command_registers(
         self, command: str, params: Mapping[str, float | str], sequence: int

@@ -37,7 +37,7 @@ from drivers.imu import ImuBlock, ImuSource
 from drivers.modbus import ModbusError
 from drivers.operator import Operator, OperatorError, OperatorResponse, PoseRequest
 from drivers.station import Station
-from drivers.table import RateTable, TableError, TableFault, TableState
+from drivers.table import RateTable, TableControllerFrozen, TableError, TableFault, TableState
 from orchestrator.journal import Journal, JournalError
 from orchestrator.mcapio import read_campaign_segments
 from orchestrator.recorder import (
@@ -315,6 +315,9 @@ class Engine:
     async def _poll_table(self) -> None:
         try:
             state = await self.devices.table.read_state()
+        except TableControllerFrozen as exc:
+            self._set_fault(DeviceFault(str(exc)))
+            return
         except Exception as exc:
             self._set_fault(DeviceFault(f"rate table stopped answering: {exc}"))
             return

@@ -82,6 +82,7 @@ FAULT_ACTIONS = (
     "chamber_alarm",
     "table_fault",
     "table_stall",
+    "table_freeze",
     "estop",
     "chamber_mute",
     "table_disconnect",
@@ -100,7 +101,8 @@ class ScheduledFault:
     time it starts it, in this run).
 
     ``action``: ``chamber_alarm`` (``value`` = alarm code), ``table_fault`` (``value`` = drive fault
-    code 3, 4 or 5), ``table_stall`` (the drive brakes to rest and reports nothing), ``estop``,
+    code 3, 4 or 5), ``table_stall`` (the drive brakes to rest and reports nothing), ``table_freeze``
+    (the controller hangs, its Modbus side answering with stale values; the drive turns on), ``estop``,
     ``chamber_mute`` (the chamber stops answering for good),
     ``table_disconnect`` / ``chamber_disconnect`` (the link is cut for ``value`` seconds),
     ``table_drop_replies`` / ``chamber_drop_replies`` (``value`` = fraction of replies lost for the rest
@@ -193,6 +195,8 @@ class FaultScheduler:
             lab.table.inject_fault(TableFault(int(value)))
         elif action == "table_stall":
             lab.world.table_stop(now_ns, lab.table.max_accel_dps2)
+        elif action == "table_freeze":
+            lab.table.freeze_controller()
         elif action == "estop":
             lab.table.press_estop()
         elif action == "chamber_mute":

@@ -39,6 +39,11 @@ if TYPE_CHECKING:
     from simulators.world import World
 
 Params = dict[str, float | str]
+# The controller's device heartbeat counts its nominal 10 ms ticks of device time, whatever tick a
+# scaled real-time run checks the watchdog at: sped up 500 times, a host still sees it move between
+# two readings, and 65536 ticks (655 s) are far more than any watchdog timeout (a host waits that long
+# before it calls a standing counter frozen).
+DEVICE_TICK_US = 10_000
 
 
 @dataclass(frozen=True)
@@ -106,6 +111,8 @@ class TableServer:
         self._result = "NONE"
         self._watchdog_tripped = False
         self._estop_pressed = False
+        # A frozen controller's Modbus side answers with the input image of the moment it froze.
+        self._frozen_inputs: list[int] | None = None
         self._last_heartbeat_ns = self.boot_ns
         self._server: ModbusTcpDeviceServer | None = None
         self._ticker: Timer | None = None
@@ -179,6 +186,14 @@ class TableServer:
         self._mode = "IDLE"
         self.command_log.append(CommandRecord(t_ns, f"FAULT_{code.name}", {}, "FAULT"))
 
+    def freeze_controller(self) -> None:
+        """The controller's firmware hangs while its Modbus interface still answers: every input
+        register keeps the value of this moment (device heartbeat and time included), writes are taken
+        and ignored, its watchdog no longer runs, and the drive goes on doing what it was doing."""
+        t_ns = self.clock.now_ns()
+        self._frozen_inputs = self._input_registers(t_ns)
+        self.command_log.append(CommandRecord(t_ns, "CONTROLLER_FROZEN", {}, "FAULT"))
+
     # -- watchdog -------------------------------------------------------------------------------------
 
     def _watchdog_deadline_ns(self) -> int | None:
@@ -190,13 +205,15 @@ class TableServer:
     async def _on_advance(self, t_ns: int) -> None:
         # Trips only once the deadline is strictly in the past, so a heartbeat exactly at it still counts.
         deadline = self._watchdog_deadline_ns()
-        if deadline is not None and deadline < t_ns:
+        if deadline is not None and deadline < t_ns and self._frozen_inputs is None:
             self._trip_watchdog(deadline)
 
     async def _on_tick(self) -> None:
         self._check_watchdog(self.clock.now_ns())
 
     def _check_watchdog(self, t_ns: int) -> None:
+        if self._frozen_inputs is not None:
+            return
         deadline = self._watchdog_deadline_ns()
         if deadline is not None and deadline < t_ns:
             self._trip_watchdog(t_ns)
@@ -225,12 +242,15 @@ class TableServer:
         t_ns = self.clock.now_ns()
         self._check_watchdog(t_ns)
         if table == "input":
-            return self._input_registers(t_ns)[address : address + count]
+            inputs = self._input_registers(t_ns) if self._frozen_inputs is None else self._frozen_inputs
+            return inputs[address : address + count]
         return self._holding[address : address + count]
 
     def write_registers(self, address: int, values: list[int]) -> ExcCodes | None:
         if not self._mapped("holding", address, len(values)):
             return ExcCodes.ILLEGAL_ADDRESS
+        if self._frozen_inputs is not None:
+            return None
         t_ns = self.clock.now_ns()
         self._check_watchdog(t_ns)
         return self._write(t_ns, address, values)
@@ -404,7 +424,7 @@ class TableServer:
             "active_mode": self._mode,
             "ack_sequence": self._ack,
             "command_result": self._result,
-            "device_heartbeat": (device_us // round(self.tick_s * 1e6)) & 0xFFFF,
+            "device_heartbeat": (device_us // DEVICE_TICK_US) & 0xFFFF,
             "device_time_us": device_us,
             "angle_deg": state.angle_deg,
             "rate_dps": state.rate_dps,

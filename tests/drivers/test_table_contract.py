@@ -22,6 +22,7 @@ from drivers.table import (
     DeviceClockMapper,
     ModbusRateTable,
     TableCommandRejected,
+    TableControllerFrozen,
     TableError,
     TableFault,
     table_map,
@@ -235,6 +236,27 @@ async def test_stopped_heartbeat_makes_the_table_stop_itself(bench: Bench) -> No
     await bench.clock.sleep(5.0)
     await bench.table.set_rate(10.0, 10.0)
     assert (await bench.table.read_state()).mode == "RATE"
+
+
+async def read_at_10_hz_for(bench: Bench, seconds: float) -> None:
+    for _ in range(round(seconds * 10)):
+        await bench.table.read_state()
+        await bench.clock.sleep(0.1)
+
+
+async def test_a_controller_that_freezes_while_it_answers_is_reported(bench: Bench) -> None:
+    await bench.table.enable()
+    await bench.table.set_rate(30.0, 30.0)
+    await bench.clock.sleep(2.0)
+    bench.server.freeze_controller()
+    # Within the watchdog timeout (2 s) a standing heartbeat is only a stale reading.
+    await read_at_10_hz_for(bench, 1.9)
+    # A reading after a longer silence cannot tell a frozen counter from one that came round: afresh.
+    await bench.clock.sleep(5.0)
+    await read_at_10_hz_for(bench, 1.9)
+    with pytest.raises(TableControllerFrozen, match="controller frozen: its heartbeat has stood at"):
+        await read_at_10_hz_for(bench, 0.5)
+    assert bench.server.world.table_state(bench.clock.now_ns()).moving, "the drive turns on"
 
 
 async def test_estop_is_reported_and_reset_needs_release(bench: Bench) -> None:

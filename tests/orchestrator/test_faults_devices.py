@@ -128,6 +128,21 @@ def test_a_table_that_stalls_silently_is_a_safe_pause(tmp_path_factory: pytest.T
     assert not after.table_moving
 
 
+def test_a_table_controller_that_freezes_is_a_safe_pause_that_asks_for_the_estop(
+    tmp_path_factory: pytest.TempPathFactory,
+) -> None:
+    # Handling: ModbusRateTable._check_controller_beat (the table answers, its heartbeat stands still).
+    run, after, stderr = run_campaign(
+        tmp_path_factory.mktemp("freeze") / "campaign", _mid_segment(ESTOP_STEP, "table_freeze")
+    )
+    assert run.code == 3
+    message = stop_message(stderr)
+    assert "controller frozen" in message and "e-stop" in message, message
+    assert after.chamber_setpoint_c == SAFE_SETPOINT_C
+    assert after.table_moving, "a frozen controller does not obey a stop: hence the e-stop"
+    assert journal_steps(run.out_dir)[ESTOP_STEP].state != "done"
+
+
 def test_a_drive_fault_in_the_resumed_campaign_stops_it_again(resumed: Resumed) -> None:
     assert resumed.codes[0] == 3
     assert f"rate table fault {int(TableFault.DRIVE)}" in resumed.messages[0]
