@@ -11,12 +11,16 @@ input is named on the page and the rest of the report is still written: an inter
 from __future__ import annotations
 
 import base64
+import ctypes
 import hashlib
 import io
 import json
 import math
 import multiprocessing
+import os
 import re
+import signal
+import sys
 from collections.abc import Iterable, Mapping, Sequence
 from concurrent.futures import ProcessPoolExecutor
 from dataclasses import dataclass, field, replace
@@ -1470,6 +1474,19 @@ def _environment() -> jinja2.Environment:
     )
 
 
+_PR_SET_PDEATHSIG = 1  # linux/prctl.h
+
+
+def _die_with_parent(parent_pid: int) -> None:
+    """Initializer of the report's forked worker. Killed mid-report (kill -9), the parent leaves the
+    worker blocked for good on the result pipe, whose read end the fork also gave the worker; the kernel
+    ends the worker with its parent instead."""
+    if sys.platform.startswith("linux"):
+        ctypes.CDLL(None, use_errno=True).prctl(_PR_SET_PDEATHSIG, signal.SIGKILL)
+    if os.getppid() != parent_pid:
+        os._exit(1)  # the parent died before the line above
+
+
 def render_report(campaign_dir: str | Path) -> str:
     """The report of the campaign in ``campaign_dir`` as one self-contained HTML page.
 
@@ -1478,7 +1495,12 @@ def render_report(campaign_dir: str | Path) -> str:
     data = load_campaign(campaign_dir, recordings=False)
     model_plots = None
     if data.calibration is not None:
-        with ProcessPoolExecutor(max_workers=1, mp_context=multiprocessing.get_context("fork")) as pool:
+        with ProcessPoolExecutor(
+            max_workers=1,
+            mp_context=multiprocessing.get_context("fork"),
+            initializer=_die_with_parent,
+            initargs=(os.getpid(),),
+        ) as pool:
             drawing = pool.submit(_model_plots_of, data)
             _load_recordings(data)
             model_plots = drawing.result()
