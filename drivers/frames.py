@@ -362,22 +362,21 @@ _CRC_PAIR_MIN_ROWS = 1024
 @cache
 def _crc_pair_tables(
     width: int, poly: int, init: int, length: int
-) -> tuple[NDArray[Any], NDArray[Any] | None]:
+) -> tuple[NDArray[Any], NDArray[Any] | None, int]:
     """Tables of two adjacent positions at once: P_k[(a << 8) | b] = T_2k[a] ⊕ T_2k+1[b] (65536 entries
-    each), and an odd length's last position table; the init term is :func:`_crc_position_tables`'."""
-    tables, _ = _crc_position_tables(width, poly, init, length)
+    each), an odd length's last position table, and the init term (see :func:`_crc_position_tables`)."""
+    tables, init_term = _crc_position_tables(width, poly, init, length)
     pairs = length // 2
     paired = tables[0 : 2 * pairs : 2, :, None] ^ tables[1 : 2 * pairs : 2, None, :]
     last = tables[-1] if length % 2 else None
-    return np.ascontiguousarray(paired.reshape(pairs, 65536)), last
+    return np.ascontiguousarray(paired.reshape(pairs, 65536)), last, init_term
 
 
 def _crc_by_pairs(messages: U8, width: int, poly: int, init: int) -> NDArray[Any]:
     # Half the lookups of the byte tables, each a take() from one position's table along a contiguous
     # row of the transposed messages: about a third of the cost per row for a minute of IMU frames.
     length = messages.shape[1]
-    paired, last = _crc_pair_tables(width, poly, init, length)
-    _, init_term = _crc_position_tables(width, poly, init, length)
+    paired, last, init_term = _crc_pair_tables(width, poly, init, length)
     words = np.ascontiguousarray(messages[:, : 2 * paired.shape[0]]).view(">u2").T.copy()
     crc = paired[0].take(words[0])
     for k in range(1, paired.shape[0]):

@@ -514,10 +514,10 @@ class ModbusRateTable:
             self._device_beat = (beat, now_ns, now_ns)
             return
         self._device_beat = (beat, last[1], now_ns)
-        still_s = (now_ns - last[1]) / 1e9
-        if still_s > self.watchdog_timeout_s:
+        if now_ns - last[1] > limit_ns:
             raise TableControllerFrozen(
-                f"rate table: controller frozen: its heartbeat has stood at {beat} for {still_s:.1f} s "
+                f"rate table: controller frozen: its heartbeat has stood at {beat} for "
+                f"{(now_ns - last[1]) / 1e9:.1f} s "
                 "while it still answers; it may be turning and will not obey a stop: use the e-stop"
             )
 

@@ -198,22 +198,21 @@ class TableServer:
 
     def _watchdog_deadline_ns(self) -> int | None:
         timeout_ms = self._holding_value("watchdog_timeout_ms")
-        if not timeout_ms or not self._enabled or self._watchdog_tripped:
+        # A frozen controller's watchdog no longer runs.
+        if not timeout_ms or not self._enabled or self._watchdog_tripped or self._frozen_inputs is not None:
             return None
         return self._last_heartbeat_ns + int(timeout_ms) * 1_000_000
 
     async def _on_advance(self, t_ns: int) -> None:
         # Trips only once the deadline is strictly in the past, so a heartbeat exactly at it still counts.
         deadline = self._watchdog_deadline_ns()
-        if deadline is not None and deadline < t_ns and self._frozen_inputs is None:
+        if deadline is not None and deadline < t_ns:
             self._trip_watchdog(deadline)
 
     async def _on_tick(self) -> None:
         self._check_watchdog(self.clock.now_ns())
 
     def _check_watchdog(self, t_ns: int) -> None:
-        if self._frozen_inputs is not None:
-            return
         deadline = self._watchdog_deadline_ns()
         if deadline is not None and deadline < t_ns:
             self._trip_watchdog(t_ns)

@@ -212,7 +212,7 @@ MUTANTS = (
         "frozen_controller",
         "a table controller that hangs while its Modbus side answers ends in a safe pause",
         "drivers/table.py",
-        (("        if still_s > self.watchdog_timeout_s:\n", "        if False:\n"),),
+        (("        if now_ns - last[1] > limit_ns:\n", "        if False:\n"),),
         (
             f"{TABLE}::test_a_controller_that_freezes_while_it_answers_is_reported",
             f"{DEVICES}::test_a_table_controller_that_freezes_is_a_safe_pause_that_asks_for_the_estop",
