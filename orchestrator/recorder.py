@@ -285,13 +285,85 @@ def _disk_error(action: str, path: Path, error: OSError) -> RecorderError:
     return RecorderError(f"{path}: cannot {action}: {reason}{f' ({code})' if code else ''}")
 
 
+def imu_block_arrays(
+    t_ns: ArrayLike,
+    seq: ArrayLike,
+    gyro_dps: ArrayLike,
+    accel_g: ArrayLike,
+    temperature_c: ArrayLike,
+    status: ArrayLike,
+) -> tuple[
+    NDArray[np.int64],
+    NDArray[np.int64],
+    NDArray[np.float64],
+    NDArray[np.float64],
+    NDArray[np.float64],
+    NDArray[np.int64],
+]:
+    """The arrays of an ``/imu`` write as contiguous int64/float64 (N, N, N×3, N×3, N, N); ValueError if
+    their lengths disagree."""
+    times = np.ascontiguousarray(t_ns, dtype=np.int64)
+    count = times.shape[0]
+    seqs = np.ascontiguousarray(seq, dtype=np.int64)
+    gyro = np.ascontiguousarray(gyro_dps, dtype=np.float64).reshape(count, 3)
+    accel = np.ascontiguousarray(accel_g, dtype=np.float64).reshape(count, 3)
+    temps = np.ascontiguousarray(temperature_c, dtype=np.float64)
+    statuses = np.ascontiguousarray(status, dtype=np.int64)
+    if not (seqs.shape == temps.shape == statuses.shape == (count,)):
+        raise ValueError(f"IMU arrays disagree in length: t_ns has {count} samples")
+    return times, seqs, gyro, accel, temps, statuses
+
+
+class SegmentCollector:
+    """A segment exactly as a reader of its finished file builds it, kept while the file is written: the
+    engine fits a point from these without reading its files back. ``record`` is the segment's
+    ``/campaign/segment`` record once it has one."""
+
+    def __init__(self) -> None:
+        self._imu_parts: list[ImuArrays] = []
+        self._table_rows: list[tuple[int, float, float]] = []
+        self.record: SegmentRecord | None = None
+
+    def add_imu(
+        self,
+        times: NDArray[np.int64],
+        seqs: NDArray[np.int64],
+        gyro: NDArray[np.float64],
+        accel: NDArray[np.float64],
+        temps: NDArray[np.float64],
+    ) -> None:
+        """Samples as :func:`imu_block_arrays` returns them (copied: the caller may reuse its arrays)."""
+        self._imu_parts.append(ImuArrays(times.copy(), seqs.copy(), gyro.copy(), accel.copy(), temps.copy()))
+
+    def add_table_state(self, t_ns: int, angle_deg: float, rate_dps: float) -> None:
+        self._table_rows.append((t_ns, angle_deg, rate_dps))
+
+    def segment(self, path: Path) -> Segment:
+        """The samples and table states added, within ``[start_ns, end_ns]`` of :attr:`record`."""
+        if self.record is None:
+            raise RuntimeError(f"{path}: write_segment() has not been called")
+        record = self.record
+        imu = ImuArrays.concatenate(self._imu_parts)
+        order = np.argsort(imu.t_ns, kind="stable")
+        imu = ImuArrays(
+            imu.t_ns[order], imu.seq[order], imu.gyro_dps[order], imu.accel_g[order], imu.temperature_c[order]
+        )
+        table = TableArrays(
+            np.array([row[0] for row in self._table_rows], dtype=np.int64),
+            np.array([row[1] for row in self._table_rows], dtype=np.float64),
+            np.array([row[2] for row in self._table_rows], dtype=np.float64),
+        )
+        return Segment(record, imu.window(record.start_ns, record.end_ns), table_window(table, record))
+
+
 class SegmentWriter:
     """Writes one segment's MCAP file: every channel registered at the start, metadata first.
 
     ``path`` is the completed file's name (see :func:`segment_path`); data goes to ``path + ".part"`` until
     :meth:`finish`. ``station_meta`` needs the keys of :data:`STATION_METADATA_KEYS`, ``procedure_meta``
-    those of :data:`PROCEDURE_METADATA_KEYS` (numbers as strings that parse as floats). Not thread-safe:
-    one writer per file, used from one task.
+    those of :data:`PROCEDURE_METADATA_KEYS` (numbers as strings that parse as floats). ``collect``: keep
+    what :meth:`collected_segment` returns (a writer in the recorder process has no use for it). Not
+    thread-safe: one writer per file, used from one task.
     """
 
     def __init__(
@@ -300,6 +372,7 @@ class SegmentWriter:
         *,
         station_meta: Mapping[str, str],
         procedure_meta: Mapping[str, str],
+        collect: bool = True,
     ) -> None:
         self.path = Path(path)
         if self.path.suffix != ".mcap":
@@ -309,9 +382,7 @@ class SegmentWriter:
         self.part_path = self.path.with_name(self.path.name + PART_SUFFIX)
         self._closed = False
         self._period_ns = 0
-        self._imu_parts: list[ImuArrays] = []
-        self._table_rows: list[tuple[int, float, float]] = []
-        self._record: SegmentRecord | None = None
+        self.collector = SegmentCollector() if collect else None
         self.samples_written = 0
         try:
             self.path.parent.mkdir(parents=True, exist_ok=True)
@@ -365,18 +436,14 @@ class SegmentWriter:
         status: ArrayLike,
     ) -> None:
         """As :meth:`write_imu`, from arrays: ``t_ns``, unwrapped ``seq``, N×3 ``gyro_dps``/``accel_g``."""
-        times = np.ascontiguousarray(t_ns, dtype=np.int64)
+        times, seqs, gyro, accel, temps, statuses = imu_block_arrays(
+            t_ns, seq, gyro_dps, accel_g, temperature_c, status
+        )
         count = times.shape[0]
         if count == 0:
             return
-        seqs = np.ascontiguousarray(seq, dtype=np.int64)
-        gyro = np.ascontiguousarray(gyro_dps, dtype=np.float64).reshape(count, 3)
-        accel = np.ascontiguousarray(accel_g, dtype=np.float64).reshape(count, 3)
-        temps = np.ascontiguousarray(temperature_c, dtype=np.float64)
-        statuses = np.ascontiguousarray(status, dtype=np.int64)
-        if not (seqs.shape == temps.shape == statuses.shape == (count,)):
-            raise ValueError(f"IMU arrays disagree in length: t_ns has {count} samples")
-        self._imu_parts.append(ImuArrays(times.copy(), seqs.copy(), gyro.copy(), accel.copy(), temps.copy()))
+        if self.collector is not None:
+            self.collector.add_imu(times, seqs, gyro, accel, temps)
         option = orjson.OPT_SERIALIZE_NUMPY
         for start, stop, period_ns in self._blocks(times, seqs):
             t0_ns = int(times[start])
@@ -448,7 +515,8 @@ class SegmentWriter:
         """Record a rate-table poll (``/table/state``); ``angle_deg`` is the total unwrapped angle."""
         angle = float(angle_deg)
         rate = float(rate_dps)
-        self._table_rows.append((int(t_ns), angle, rate))
+        if self.collector is not None:
+            self.collector.add_table_state(int(t_ns), angle, rate)
         message = {
             "angle_deg": _finite_or_none(angle),
             "rate_dps": _finite_or_none(rate),
@@ -469,7 +537,8 @@ class SegmentWriter:
 
     def write_segment(self, record: SegmentRecord) -> None:
         """Record the segment's ``/campaign/segment`` message (log time ``end_ns``) when it ends."""
-        self._record = record
+        if self.collector is not None:
+            self.collector.record = record
         self._add("/campaign/segment", record.end_ns, to_strict_json(record.to_json()))
 
     def write_operator(
@@ -496,22 +565,10 @@ class SegmentWriter:
         self._add("/fit/point", t_ns, to_strict_json(obj))
 
     def collected_segment(self) -> Segment:
-        """The segment exactly as a reader of the finished file builds it: the samples and table states
-        written, within ``[start_ns, end_ns]`` of the record given to :meth:`write_segment`."""
-        if self._record is None:
-            raise RuntimeError(f"{self.path}: write_segment() has not been called")
-        record = self._record
-        imu = ImuArrays.concatenate(self._imu_parts)
-        order = np.argsort(imu.t_ns, kind="stable")
-        imu = ImuArrays(
-            imu.t_ns[order], imu.seq[order], imu.gyro_dps[order], imu.accel_g[order], imu.temperature_c[order]
-        )
-        table = TableArrays(
-            np.array([row[0] for row in self._table_rows], dtype=np.int64),
-            np.array([row[1] for row in self._table_rows], dtype=np.float64),
-            np.array([row[2] for row in self._table_rows], dtype=np.float64),
-        )
-        return Segment(record, imu.window(record.start_ns, record.end_ns), table_window(table, record))
+        """The segment exactly as a reader of the finished file builds it (see :class:`SegmentCollector`)."""
+        if self.collector is None:
+            raise RuntimeError(f"{self.path}: this writer does not collect its segment")
+        return self.collector.segment(self.path)
 
     def finish(self) -> Path:
         """Write the summary, fsync the file, rename it to its ``.mcap`` name and fsync the directory.
