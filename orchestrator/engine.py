@@ -49,6 +49,7 @@ from orchestrator.recorder import (
     move_aside,
     segment_path,
 )
+from orchestrator.recorder_process import RecorderProcess, RemoteSegmentWriter
 from orchestrator.soak import SoakCriteria, SoakMonitor, SoakState
 from orchestrator.view import View
 from procedures.calibration import assemble_calibration, dumps_calibration
@@ -188,7 +189,7 @@ class _Recording:
     """The step being recorded: its file and what feeds it."""
 
     step: Step
-    writer: SegmentWriter
+    writer: RemoteSegmentWriter
     start_ns: int
     kind: str
     full_rate: bool
@@ -242,6 +243,7 @@ class Engine:
         self._record_raw = record_raw
         self._on_step = on_step
         self._recording: _Recording | None = None
+        self._recorder: RecorderProcess | None = None
         self._recent: deque[ImuBlock] = deque(maxlen=64)
         self._segments: dict[str, Segment] = {}
         self._fault: CampaignStopped | None = None
@@ -439,7 +441,10 @@ class Engine:
         attempts = self.journal.mark_running(recorded.id, self.clock.now_ns())
         name = recorded.id if attempts <= 1 else f"{recorded.id}/attempt{attempts}"
         path = segment_path(self.data_dir, name)
-        writer = SegmentWriter(path, station_meta=self._station_meta, procedure_meta=self._procedure_meta)
+        assert self._recorder is not None, "segments are recorded only while the engine runs"
+        writer = self._recorder.open(
+            path, station_meta=self._station_meta, procedure_meta=self._procedure_meta
+        )
         counters = self.devices.imu.counters
         rec = _Recording(
             step=recorded,
@@ -503,8 +508,7 @@ class Engine:
             self._segments[record.segment_id] = rec.writer.collected_segment()
         return record, path
 
-    def _abandon_recording(self) -> None:
-        rec, self._recording = self._recording, None
+    def _abandon(self, rec: _Recording | None) -> None:
         if rec is not None:
             try:
                 moved = rec.writer.abandon()
@@ -528,6 +532,7 @@ class Engine:
         operator has seen the table's latched fault and cleared its cause (never an e-stop)."""
         try:
             self._set_aside_unfinished_files()
+            self._recorder = RecorderProcess()
             await self._prepare(reset_table_fault=reset_table_fault)
             for step in self.plan:
                 if self.journal.is_done(step.id):
@@ -551,6 +556,9 @@ class Engine:
             self._stop_table_polling()
             if self._chamber_timer is not None:
                 self._chamber_timer.cancel()
+            if self._recorder is not None:
+                self._recorder.close()
+                self._recorder = None
 
     def _set_aside_unfinished_files(self) -> None:
         """Move every file in ``data/`` that is not the file of a done step to ``data/incomplete/``: a
@@ -1035,11 +1043,13 @@ class Engine:
     async def _safe_stop(self, exc: BaseException) -> None:
         """Controlled stop of the table, chamber to its safe state, files closed, journal consistent."""
         reason = str(exc) or type(exc).__name__
+        # Nothing more is written to the interrupted segment; its file is closed after the hardware is
+        # safe, since closing waits for the recorder process, which must not delay a stop.
+        interrupted, self._recording = self._recording, None
         self._stop_table_polling()
         if self._chamber_timer is not None:
             self._chamber_timer.cancel()
             self._chamber_timer = None
-        self._abandon_recording()
         table = self.devices.table
         with contextlib.suppress(Exception):
             await asyncio.wait_for(table.stop(self.procedure.accel_dps2), 10.0)
@@ -1054,6 +1064,7 @@ class Engine:
                 await asyncio.wait_for(chamber.set_setpoint(safe.setpoint_c), 10.0)
             if safe.mode is not None:
                 await asyncio.wait_for(chamber.set_mode(safe.mode), 10.0)
+        self._abandon(interrupted)
         kind = "interrupt" if isinstance(exc, asyncio.CancelledError | KeyboardInterrupt) else "fault"
         with contextlib.suppress(Exception):
             self.journal.log_event(self.clock.now_ns(), kind, {"message": reason})

@@ -11,7 +11,6 @@ input is named on the page and the rest of the report is still written: an inter
 from __future__ import annotations
 
 import base64
-import ctypes
 import hashlib
 import io
 import json
@@ -19,8 +18,6 @@ import math
 import multiprocessing
 import os
 import re
-import signal
-import sys
 from collections.abc import Iterable, Mapping, Sequence
 from concurrent.futures import ProcessPoolExecutor
 from dataclasses import dataclass, field, replace
@@ -39,6 +36,7 @@ from numpy.typing import NDArray
 from orchestrator.engine import write_atomic
 from orchestrator.journal import Event, Journal, JournalError
 from orchestrator.mcapio import McapReadError, read_channel, read_channels, segment_files
+from orchestrator.processes import die_with_parent
 from orchestrator.recorder import INCOMPLETE_DIR, SUPERSEDED_DIR, segment_path
 from procedures.calibration import SENSOR_KEYS
 from procedures.compensate import Compensator
@@ -1474,19 +1472,6 @@ def _environment() -> jinja2.Environment:
     )
 
 
-_PR_SET_PDEATHSIG = 1  # linux/prctl.h
-
-
-def _die_with_parent(parent_pid: int) -> None:
-    """Initializer of the report's forked worker. Killed mid-report (kill -9), the parent leaves the
-    worker blocked for good on the result pipe, whose read end the fork also gave the worker; the kernel
-    ends the worker with its parent instead."""
-    if sys.platform.startswith("linux"):
-        ctypes.CDLL(None, use_errno=True).prctl(_PR_SET_PDEATHSIG, signal.SIGKILL)
-    if os.getppid() != parent_pid:
-        os._exit(1)  # the parent died before the line above
-
-
 def render_report(campaign_dir: str | Path) -> str:
     """The report of the campaign in ``campaign_dir`` as one self-contained HTML page.
 
@@ -1498,7 +1483,9 @@ def render_report(campaign_dir: str | Path) -> str:
         with ProcessPoolExecutor(
             max_workers=1,
             mp_context=multiprocessing.get_context("fork"),
-            initializer=_die_with_parent,
+            # Killed mid-report, the parent would leave the worker blocked for good on the result pipe,
+            # whose read end the fork also gave it.
+            initializer=die_with_parent,
             initargs=(os.getpid(),),
         ) as pool:
             drawing = pool.submit(_model_plots_of, data)

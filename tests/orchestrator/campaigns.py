@@ -106,15 +106,19 @@ class Running:
         """Stop the process (SIGSTOP) at a moment ``condition`` holds, checked again once it is frozen.
 
         A dry-run passes through a state in milliseconds, faster than a poll sees reliably; a state seen
-        while the process runs may be gone by the time a signal lands. Frozen, what the files and the
-        journal say no longer moves, so the caller kills at a moment it has verified.
+        while the process runs may be gone by the time a signal lands. Frozen, with its recorder process
+        (which writes the segment files), what the files and the journal say no longer moves, so the
+        caller kills at a moment it has verified.
         """
         while True:
             self.wait_until(condition, what, poll_s=0.001)
-            self.signal(signal.SIGSTOP)
+            frozen = [self.process.pid, *_descendants(self.process.pid)]
+            for pid in frozen:
+                os.kill(pid, signal.SIGSTOP)
             if condition():
                 return
-            self.signal(signal.SIGCONT)
+            for pid in frozen:
+                os.kill(pid, signal.SIGCONT)
 
     def signal(self, signum: int) -> None:
         os.kill(self.process.pid, signum)
@@ -129,6 +133,24 @@ class Running:
         if self._reader is not None:
             self._reader.join(10.0)
         return code
+
+
+def _descendants(pid: int) -> list[int]:
+    """The processes started by ``pid`` and by those, from /proc."""
+    parents: dict[int, list[int]] = {}
+    for stat in Path("/proc").glob("[0-9]*/stat"):
+        try:
+            fields = stat.read_text().rsplit(")", 1)[1].split()
+        except OSError:
+            continue  # ended meanwhile
+        parents.setdefault(int(fields[1]), []).append(int(stat.parent.name))
+    found: list[int] = []
+    todo = [pid]
+    while todo:
+        children = parents.get(todo.pop(), [])
+        found += children
+        todo += children
+    return found
 
 
 # -- the journal, read as another process would while the campaign runs ---------------------------------
