@@ -3,15 +3,14 @@
 Starts the simulated lab (:class:`simulators.lab.SimLab`, its servers on ephemeral loopback ports, a
 virtual clock that stays still) and times ``ModbusRateTable.read_state()`` (one FC4 snapshot read) and
 ``ModbusChamber.read_state()`` (the chamber profile's poll, one request per register span) with the
-real drivers, one request after the other. Client and server share one process and one event loop,
-as in a dry-run, so the CPU time per round trip (both ends) is reported too: it is what the ~150k table
-polls of the default campaign cost.
+real drivers, one request after the other. Client and server share one process and one event loop
+(uvloop's, :mod:`orchestrator.eventloop`), as in a dry-run, so the CPU time per round trip (both ends)
+is reported too: it is what the ~150k table polls of the default campaign cost.
 """
 
 from __future__ import annotations
 
 import argparse
-import asyncio
 import statistics
 import sys
 import time
@@ -27,6 +26,7 @@ from drivers.clock import VirtualClock
 from drivers.modbus import ModbusLink
 from drivers.regmap import load_register_map
 from drivers.table import ModbusRateTable
+from orchestrator import eventloop
 from simulators.lab import SimLab
 from simulators.truth import default_truth
 
@@ -89,7 +89,7 @@ async def _measure(count: int) -> list[Result]:
 
 
 def measure(count: int) -> list[Result]:
-    return asyncio.run(_measure(count))
+    return eventloop.run(_measure(count))
 
 
 def run(quick: bool) -> list[Result]:

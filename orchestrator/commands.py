@@ -28,6 +28,7 @@ from drivers.operator import CommandOperator, FixtureOperator, Operator
 from drivers.regmap import load_register_map
 from drivers.station import CanTransport, RtuTransport, Station, load_station
 from drivers.table import ModbusRateTable, TableError
+from orchestrator import eventloop
 from orchestrator.cli import EXIT_BAD_INPUT, EXIT_OK, EXIT_QUALITY, EXIT_RESUMABLE, UsageError
 from orchestrator.engine import (
     CampaignStopped,
@@ -417,7 +418,7 @@ def run_campaign(*, station_path: Path, procedure: str, out_dir: Path) -> int:
         return await run_engine(campaign, journal, build_devices(campaign.station, clock))
 
     try:
-        return write_campaign_report(out_dir, asyncio.run(main()))
+        return write_campaign_report(out_dir, eventloop.run(main()))
     finally:
         journal.close()
 
@@ -471,7 +472,7 @@ def resume_campaign(campaign_dir: Path, *, remeasure: int | None = None) -> int:
         async def main() -> int:
             return await run_engine(campaign, journal, build_devices(campaign.station, clock))
 
-        return write_campaign_report(campaign_dir, asyncio.run(main()))
+        return write_campaign_report(campaign_dir, eventloop.run(main()))
     finally:
         journal.close()
 

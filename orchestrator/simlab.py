@@ -26,6 +26,7 @@ from drivers.config import ConfigError, validate_data
 from drivers.operator import FixtureOperator, Operator, OperatorResponse, PoseRequest
 from drivers.station import Station
 from drivers.table import TableFault
+from orchestrator import eventloop
 from orchestrator.cli import EXIT_BAD_INPUT, EXIT_OK, UsageError
 from orchestrator.commands import (
     Campaign,
@@ -406,7 +407,7 @@ def _run_dry_campaign(
             finally:
                 await lab.stop()
 
-    return asyncio.run(main())
+    return eventloop.run(main())
 
 
 def dry_run(
@@ -452,7 +453,7 @@ def resume_dry_run(campaign: Campaign, journal: Journal, *, faults: LabFaults | 
         finally:
             await lab.stop()
 
-    return asyncio.run(main())
+    return eventloop.run(main())
 
 
 def resume_dry_campaign(
@@ -517,4 +518,4 @@ def simulate(*, truth_path: Path | None, seed: int, speed: float) -> int:
         )
         return EXIT_OK
 
-    return asyncio.run(main())
+    return eventloop.run(main())

@@ -18,7 +18,7 @@ import asyncio
 import logging
 import struct
 from collections import deque
-from typing import Literal, Protocol
+from typing import Literal, Protocol, cast
 
 from pymodbus.constants import ExcCodes
 
@@ -110,8 +110,8 @@ class _Connection(asyncio.Protocol):
         self._delayed: asyncio.Task[None] | None = None
 
     def connection_made(self, transport: asyncio.BaseTransport) -> None:
-        assert isinstance(transport, asyncio.Transport)
-        self.transport = transport
+        # uvloop's transports implement asyncio.Transport without subclassing it.
+        self.transport = cast(asyncio.Transport, transport)
         self.owner._connections.add(self)
 
     def connection_lost(self, exc: Exception | None) -> None:
