@@ -61,12 +61,21 @@ CLOSE_TIMEOUT_S = 10.0
 _F_SETPIPE_SZ = 1031  # linux/fcntl.h
 
 _HEAD = struct.Struct("=IBI")
-_IMU = struct.Struct("=IBIq")  # + count × (t_ns q, seq q, gyro 3d, accel 3d, temperature d, status q)
+_IMU = struct.Struct("=IBIq")  # + the columns of _IMU_COLUMNS, one after the other
 _TABLE = struct.Struct("=IBIqddqq")  # t_ns, angle_deg, rate_dps, status, fault
 _TRACE = struct.Struct("=IBIq7dq")  # t_ns, gyro_dps ×3, accel_g ×3, temperature_c, n
 _RAW = struct.Struct("=IBIq")  # t_ns + the bytes
 _LENGTH = struct.Struct("=I")
-_IMU_SAMPLE_BYTES = 8 + 8 + 24 + 24 + 8 + 8
+# t_ns, seq, gyro_dps, accel_g, temperature_c, status: imu_block_arrays's arrays, in its order.
+_IMU_COLUMNS: tuple[tuple[type[np.generic], int], ...] = (
+    (np.int64, 1),
+    (np.int64, 1),
+    (np.float64, 3),
+    (np.float64, 3),
+    (np.float64, 1),
+    (np.int64, 1),
+)
+_IMU_SAMPLE_BYTES = sum(np.dtype(dtype).itemsize * width for dtype, width in _IMU_COLUMNS)
 OP_IMU, OP_TABLE, OP_TRACE, OP_RAW, OP_CALL = range(5)
 
 
@@ -308,7 +317,7 @@ class RemoteSegmentWriter:
 
     def write_raw(self, t_ns: int, data: bytes) -> None:
         self._check("write /imu/raw")
-        self._process.send_raw(self._id, int(t_ns), bytes(data))
+        self._process.send_raw(self._id, int(t_ns), data)
 
     def write_trace(
         self, t_ns: int, gyro_dps: ArrayLike, accel_g: ArrayLike, temperature_c: float, n: int
@@ -515,17 +524,10 @@ def _write_all(fd: int, data: bytes | bytearray) -> None:
 def _imu_views(request: memoryview, count: int) -> tuple[np.ndarray, ...]:
     offset = _IMU.size
     arrays = []
-    for dtype, width in (
-        (np.int64, 1),
-        (np.int64, 1),
-        (np.float64, 3),
-        (np.float64, 3),
-        (np.float64, 1),
-        (np.int64, 1),
-    ):
+    for dtype, width in _IMU_COLUMNS:
         array = np.frombuffer(request, dtype=dtype, count=count * width, offset=offset)
-        arrays.append(array.reshape(count, 3) if width == 3 else array)
-        offset += 8 * width * count
+        arrays.append(array.reshape(count, width) if width > 1 else array)
+        offset += array.nbytes
     return tuple(arrays)
 
 
