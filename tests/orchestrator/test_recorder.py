@@ -8,14 +8,19 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+import zstandard
 from hypothesis import given
 from hypothesis import strategies as st
 from mcap.reader import make_reader
+from mcap.records import Chunk
+from mcap.stream_reader import StreamReader
 
 from orchestrator.mcapio import read_campaign_segments, read_channel
 from orchestrator.recorder import (
     CHANNELS,
+    CHUNK_SIZE_BYTES,
     RAW_MESSAGE_ENCODING,
+    ZSTD_LEVEL,
     RecorderError,
     SegmentWriter,
     move_partial_files,
@@ -104,6 +109,20 @@ def test_file_has_every_channel_metadata_and_a_summary(tmp_path: Path) -> None:
         )
         assert all(chunk.compression == "zstd" for chunk in summary.chunk_indexes)
         assert {m.name for m in reader.iter_metadata()} == {"station", "procedure"}
+
+
+def test_chunks_are_compressed_at_the_recorder_level(tmp_path: Path) -> None:
+    # mcap's writer has no level option: the recorder points the name it compresses with at its own
+    # compressor. A change in mcap that bypasses it shows here as chunks of another level.
+    write_segment(tmp_path, "p0/+Z/rate+10/1", 12_000)
+    with open(segment_path(tmp_path, "p0/+Z/rate+10/1"), "rb") as stream:
+        chunks = [r for r in StreamReader(stream, emit_chunks=True).records if isinstance(r, Chunk)]
+    assert len(chunks) > 1 and max(c.uncompressed_size for c in chunks) >= CHUNK_SIZE_BYTES
+    level = zstandard.ZstdCompressor(level=ZSTD_LEVEL)
+    for chunk in chunks:
+        plain = zstandard.decompress(chunk.data, max_output_size=chunk.uncompressed_size)
+        assert chunk.data == level.compress(plain)
+        assert chunk.data != zstandard.ZstdCompressor(level=3).compress(plain)
 
 
 def test_blocks_hold_consecutive_samples_within_the_size_limits(tmp_path: Path) -> None:
