@@ -70,6 +70,9 @@ AT_RATE_TIMEOUT_S = 120.0
 TURN_TIMEOUT_FACTOR = 1.5
 CHECK_S = 1.0
 VIRTUAL_CHECK_S = 60.0
+# On the virtual clock a recording's last looks end this long before its expected end (look_before_end_s).
+VIRTUAL_TAIL_LOOKS_S = (15.0, 4.0)
+MIN_TAIL_LOOK_S = 1.0
 MOVE_TIMEOUT_S = 300.0
 STOP_TIMEOUT_S = 120.0
 CHAMBER_POLL_DURING_SEGMENTS_S = 10.0
@@ -255,6 +258,7 @@ class Engine:
         # it waits for. On the virtual clock each look costs the world a catch-up of the IMU stream and
         # nobody watches a bar move: a soak there is judged every minute instead of every chamber poll.
         self._check_s = VIRTUAL_CHECK_S if self.clock.virtual else CHECK_S
+        self._tail_looks_s = VIRTUAL_TAIL_LOOKS_S if self.clock.virtual else ()
         self._pose: str | None = None
         self._pose_verified = False
         self._table_timer: Timer | None = None
@@ -390,9 +394,11 @@ class Engine:
         what: str,
         *,
         progress: Callable[[TableState], float] | None = None,
+        remaining_s: Callable[[TableState], float] | None = None,
     ) -> TableState:
         """Wait until a table poll taken from now on meets ``condition`` (the table is polled at its
-        period meanwhile; the engine wakes on that poll); DeviceFault ``what`` after ``timeout_s``."""
+        period meanwhile; the engine wakes on that poll); DeviceFault ``what`` after ``timeout_s``.
+        ``remaining_s``: how long the wait is still expected to last, from the last poll."""
         polled_here = self._table_timer is None
         self._start_table_polling()
         self._table_condition = condition
@@ -410,6 +416,8 @@ class Engine:
                 if timeout_s is not None and elapsed_s > timeout_s:
                     raise DeviceFault(what)
                 wait_s = self._check_s if timeout_s is None else min(self._check_s, timeout_s - elapsed_s)
+                if remaining_s is not None and state is not None:
+                    wait_s = look_before_end_s(wait_s, remaining_s(state), self._tail_looks_s)
                 await self._wait(max(wait_s, self.station.table.poll_period_s))
         finally:
             self._table_condition = None
@@ -936,6 +944,7 @@ class Engine:
             turn_timeout_s,
             f"rate table did not turn {target:.0f}° at {rate:g} °/s within {turn_timeout_s:.0f} s",
             progress=lambda s: abs(s.angle_deg - start_angle) / target,
+            remaining_s=lambda s: (target - abs(s.angle_deg - start_angle)) / abs(rate),
         )
 
     async def _static_segment(self, step: Step) -> None:
@@ -952,7 +961,7 @@ class Engine:
         await self._wait(hold.settle_s)
         remaining = duration
         while remaining > 0:
-            chunk = min(remaining, self._check_s)
+            chunk = look_before_end_s(min(remaining, self._check_s), remaining, self._tail_looks_s)
             await self._wait(chunk)
             remaining -= chunk
             self.view.progress(1.0 - remaining / duration)
@@ -1069,6 +1078,21 @@ class Engine:
         with contextlib.suppress(Exception):
             self.journal.log_event(self.clock.now_ns(), kind, {"message": reason})
             self.journal.advance_clock(self.clock.now_ns())
+
+
+def look_before_end_s(look_s: float, remaining_s: float, tails_s: Sequence[float]) -> float:
+    """The next look of a recording, ``remaining_s`` before its expected end: ``look_s``, cut short so
+    that it ends ``tails_s[i]`` before the end (the first tail that leaves a look of at least
+    MIN_TAIL_LOOK_S); ``tails_s`` longest first.
+
+    On the virtual clock the IMU stream catches up at the end of each look and the recorder process
+    writes what it gets while the engine goes on polling; the segment's end waits for the rest. Looks
+    that end shortly before the end hand the recorder most of a segment early, so that little is left
+    to write when it ends."""
+    for tail_s in tails_s:
+        if remaining_s - tail_s >= MIN_TAIL_LOOK_S:
+            return min(look_s, remaining_s - tail_s)
+    return look_s
 
 
 def _fault_name(code: int) -> str:
