@@ -399,24 +399,29 @@ class SerialImu(_StreamCore):
     def _on_readable(self) -> None:
         assert self._serial is not None
         fd = self._serial.fileno()
-        # One read per readiness event (the loop calls again while bytes remain): on a pty, a read that
-        # finds the line discipline empty first waits for the kernel's flush work to run, so reading
-        # until nothing is left cost a wait per event, about a third of a dry-run's IMU transfer.
-        try:
-            chunk = os.read(fd, 1 << 16)
-        except BlockingIOError:
-            chunk = b""
-        except OSError as exc:
-            # EIO: the other end of a pty went away; the port is gone for good.
-            asyncio.get_running_loop().remove_reader(fd)
-            self._flush()
-            reason = "closed by the device" if exc.errno == errno.EIO else exc.strerror
-            self._fail(ConnectionError(f"{self.port_path}: {reason}"))
-            return
-        if chunk:
+        while True:
+            try:
+                chunk = os.read(fd, 1 << 16)
+            except BlockingIOError:
+                break
+            except OSError as exc:
+                # EIO: the other end of a pty went away; the port is gone for good.
+                asyncio.get_running_loop().remove_reader(fd)
+                self._flush()
+                reason = "closed by the device" if exc.errno == errno.EIO else exc.strerror
+                self._fail(ConnectionError(f"{self.port_path}: {reason}"))
+                return
+            if not chunk:
+                break
             self._pending.append(chunk)
             self._pending_bytes += len(chunk)
             self._read_bytes += len(chunk)
+            if self._clock.virtual:
+                # One read per event (the loop calls again while bytes remain): on a pty, a read that
+                # finds the line discipline empty first waits for the kernel's flush work, a third of a
+                # dry-run's IMU transfer. Sample times there are exact; in real time they are fitted from
+                # arrival times, so the port is drained for its freshest bytes.
+                break
         waiting = any(self._read_bytes >= n for n, _ in self._waiters)
         if not self._clock.virtual or waiting or self._pending_bytes >= self._batch_bytes:
             self._flush()
