@@ -53,7 +53,7 @@ def ingest(layout_name: str, data: bytes, directory: Path) -> tuple[int, float]:
     procedure = {key: "bench" for key in PROCEDURE_METADATA_KEYS}
     start = time.process_time()
     decoder = BlockDecoder(layout)
-    unwrapper = SequenceUnwrapper(layout.sequence_bits, RATE_HZ)
+    unwrapper = SequenceUnwrapper(layout.counter_modulus, RATE_HZ)
     timebase = SampleTimebase(RATE_HZ)
     timebase.set_anchor(T0_NS, 0)
     writer = SegmentWriter(directory / f"{layout_name}.mcap", station_meta=meta, procedure_meta=procedure)

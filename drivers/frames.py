@@ -28,7 +28,7 @@ from drivers.config import ConfigError, PathKey, StrictModel, format_field, line
 
 PROFILE_DIR = Path(__file__).parent / "profiles" / "imu"
 
-FieldType = Literal["u8", "i8", "u16", "i16", "u32", "i32", "f32", "f64"]
+FieldType = Literal["u8", "i8", "u16", "i16", "u24", "i24", "u32", "i32", "f32", "f64"]
 Meaning = Literal[
     "gyro_x", "gyro_y", "gyro_z", "accel_x", "accel_y", "accel_z", "temperature", "status", "sequence"
 ]
@@ -39,6 +39,8 @@ _TYPE_CODES: dict[str, str] = {
     "i8": "i1",
     "u16": "u2",
     "i16": "i2",
+    "u24": "u4",  # read and written byte by byte (numpy has no 3-byte integer); bounds below
+    "i24": "i4",
     "u32": "u4",
     "i32": "i4",
     "f32": "f4",
@@ -54,8 +56,20 @@ F64 = NDArray[np.float64]
 I64 = NDArray[np.int64]
 
 
+_INT24 = ("u24", "i24")
+
+
 def _type_size(type_name: str) -> int:
-    return int(_TYPE_CODES[type_name][1])
+    return 3 if type_name in _INT24 else int(_TYPE_CODES[type_name][1])
+
+
+def _integer_bounds(type_name: str) -> tuple[int, int]:
+    if type_name == "u24":
+        return 0, (1 << 24) - 1
+    if type_name == "i24":
+        return -(1 << 23), (1 << 23) - 1
+    info = np.iinfo(_TYPE_CODES[type_name])
+    return int(info.min), int(info.max)
 
 
 def _is_integer_type(type_name: str) -> bool:
@@ -70,13 +84,19 @@ def _parse_hex(text: str) -> bytes:
 
 
 class FieldSpec(StrictModel):
-    """One quantity in a record: ``value = raw · scale`` (gyro then converted from ``gyro_units``)."""
+    """One quantity in a record: ``value = raw · scale + bias`` (gyro then converted from
+    ``gyro_units``).
+
+    ``channel`` names a temperature field when a record has several (the layout's
+    ``temperature_channel`` picks the one that drives the temperature model)."""
 
     meaning: Meaning
     offset: int = Field(ge=0)
     type: FieldType
     endian: Endian | None = None
     scale: float = 1.0
+    bias: float = 0.0
+    channel: str | None = Field(default=None, min_length=1)
 
     @field_validator("scale")
     @classmethod
@@ -84,6 +104,11 @@ class FieldSpec(StrictModel):
         if value == 0:
             raise ValueError("must not be 0")
         return value
+
+    @property
+    def key(self) -> str:
+        """The field's name in decoded columns: its meaning, with the channel of a named temperature."""
+        return self.meaning if self.channel is None else f"{self.meaning}.{self.channel}"
 
 
 class ChecksumSpec(StrictModel):
@@ -108,19 +133,42 @@ class ChecksumSpec(StrictModel):
         return self.width_bytes if self.kind == "sum" else _CHECKSUM_WIDTH[self.kind]
 
 
+class ValiditySpec(StrictModel):
+    """A sample is valid when ``status & mask == value``; an invalid one is rejected like a bad checksum."""
+
+    mask: int = Field(ge=1)
+    value: int = Field(ge=0)
+
+
 class RecordLayout(StrictModel):
-    """Fields of one fixed-length binary record (a serial frame, or a reassembled CAN sample)."""
+    """Fields of one fixed-length binary record (a serial frame, or a reassembled CAN sample).
+
+    ``gyro_output``/``accel_output``: ``rate`` (°/s or rad/s, g₀) or ``increment`` per sample (Δθ in
+    ° or rad, Δv in g₀·s), turned into rates by multiplying with the sample rate on decoding.
+    """
 
     name: str
     description: str = ""
     length: int = Field(gt=0, le=4096)
     endian: Endian
     gyro_units: Literal["dps", "rad_s"]
+    gyro_output: Literal["rate", "increment"] = "rate"
+    accel_output: Literal["rate", "increment"] = "rate"
     fields: tuple[FieldSpec, ...]
     status_ok: int = Field(default=0, ge=0)  # the status word of a healthy sample (what the simulator sends)
+    valid: ValiditySpec | None = None
+    temperature_channel: str | None = None
 
     def field(self, meaning: str) -> FieldSpec | None:
+        """The field of ``meaning``; for ``temperature``, the one that drives the model."""
+        if meaning == "temperature" and self.temperature_channel is not None:
+            return next((f for f in self.fields if f.channel == self.temperature_channel), None)
         return next((f for f in self.fields if f.meaning == meaning), None)
+
+    @property
+    def needs_rate(self) -> bool:
+        """Increments are turned into rates with the sample rate, which the decoder must then be given."""
+        return "increment" in (self.gyro_output, self.accel_output)
 
     def resolution(self, meaning: str) -> float:
         """The smallest step a field can report: one count of an integer field, 0 for a float one."""
@@ -129,78 +177,139 @@ class RecordLayout(StrictModel):
             raise KeyError(f"{self.name}: no {meaning} field")
         return abs(spec.scale) if _is_integer_type(spec.type) else 0.0
 
-    def dtype(self) -> np.dtype[Any]:
-        """Structured dtype whose field names are the meanings."""
-        return _record_plan(self).dtype
-
-    def decode_records(self, records: U8) -> dict[str, NDArray[Any]]:
-        """Decode an (N, length) uint8 array: physical gyro_dps, accel_g, temperature_c, status."""
+    def decode_records(self, records: U8, rate_hz: float | None = None) -> dict[str, NDArray[Any]]:
+        """Decode an (N, length) uint8 array: physical gyro_dps, accel_g, temperature_c, status, and
+        ``valid`` (the status passes ``valid``). ``rate_hz`` (samples/s) turns increments into rates."""
         plan = _record_plan(self)
+        per_sample = _per_sample_factor(self, rate_hz)
+        records = np.ascontiguousarray(records)
         n = records.shape[0]
-        view = np.ascontiguousarray(records).reshape(-1).view(plan.dtype)
+        view = records.reshape(-1).view(plan.dtype)
         gyro = np.empty((n, 3))
         accel = np.empty((n, 3))
-        for axis, (meaning, scale) in enumerate(plan.gyro_scales):
-            np.multiply(view[meaning], scale, out=gyro[:, axis], dtype=np.float64)
-        for axis, (meaning, scale) in enumerate(plan.accel_scales):
-            np.multiply(view[meaning], scale, out=accel[:, axis], dtype=np.float64)
-        temperature = view["temperature"].astype(np.float64) * plan.temperature_scale
-        status = (
-            np.zeros(n, np.int64)
-            if plan.status_scale is None
-            else np.round(view["status"].astype(np.float64) * plan.status_scale).astype(np.int64)
-        )
+        for target, scales, factor in (
+            (gyro, plan.gyro_scales, per_sample[0]),
+            (accel, plan.accel_scales, per_sample[1]),
+        ):
+            for axis, (key, scale, bias) in enumerate(scales):
+                np.multiply(_column(plan, records, view, key), scale * factor, out=target[:, axis])
+                if bias:
+                    target[:, axis] += bias * factor
+        temperature = _column(plan, records, view, plan.temperature_key) * plan.temperature_scale
+        if plan.temperature_bias:
+            temperature += plan.temperature_bias
+        if plan.status_scale is None:
+            status = np.zeros(n, np.int64)
+        else:
+            status = np.round(_column(plan, records, view, "status") * plan.status_scale).astype(np.int64)
+        valid = np.ones(n, bool) if self.valid is None else (status & self.valid.mask) == self.valid.value
         out: dict[str, NDArray[Any]] = {
             "gyro_dps": gyro,
             "accel_g": accel,
             "temperature_c": temperature,
             "status": status,
+            "valid": valid,
         }
         if plan.has_sequence:
-            out["sequence"] = view["sequence"].astype(np.int64)
+            out["sequence"] = _column(plan, records, view, "sequence").astype(np.int64)
         return out
 
     def encode_records(
-        self, gyro_dps: F64, accel_g: F64, temperature_c: F64, status: NDArray[Any], sequence: I64 | None
+        self,
+        gyro_dps: F64,
+        accel_g: F64,
+        temperature_c: F64,
+        status: NDArray[Any],
+        sequence: I64 | None,
+        rate_hz: float | None = None,
     ) -> U8:
-        """Inverse of :meth:`decode_records`: an (N, length) uint8 array, other bytes zero."""
+        """Inverse of :meth:`decode_records`: an (N, length) uint8 array, other bytes zero. Every
+        temperature channel carries ``temperature_c``."""
         plan = _record_plan(self)
+        per_sample = _per_sample_factor(self, rate_hz)
         n = len(temperature_c)
         records = np.zeros(n, plan.dtype)
-        gyro = np.asarray(gyro_dps, np.float64)
-        accel = np.asarray(accel_g, np.float64)
-        columns: dict[str, NDArray[Any]] = {"temperature": np.asarray(temperature_c, np.float64)}
+        gyro = np.asarray(gyro_dps, np.float64) * (plan.from_dps / per_sample[0])
+        accel = np.asarray(accel_g, np.float64) / per_sample[1]
+        temperature = np.asarray(temperature_c, np.float64)
+        columns: dict[str, NDArray[Any]] = {}
         for axis, meaning in enumerate(GYRO_MEANINGS):
-            columns[meaning] = gyro[:, axis] * plan.from_dps if plan.from_dps != 1.0 else gyro[:, axis]
+            columns[meaning] = gyro[:, axis]
         for axis, meaning in enumerate(ACCEL_MEANINGS):
             columns[meaning] = accel[:, axis]
         if plan.status_scale is not None:
             columns["status"] = np.asarray(status, np.float64)
-        for meaning, scale, bounds in plan.encoders:
-            if meaning == "sequence":
+        wide: list[tuple[_Column, NDArray[Any]]] = []
+        for column in plan.columns.values():
+            if column.meaning == "sequence":
                 assert sequence is not None
-                records["sequence"] = sequence
-                continue
-            scaled = columns[meaning] / scale
-            if bounds is not None:
-                records[meaning] = np.clip(np.round(scaled), bounds[0], bounds[1])
+                raw: NDArray[Any] = np.asarray(sequence)
             else:
-                records[meaning] = scaled
-        return records.view(np.uint8).reshape(n, self.length)
+                value = temperature if column.meaning == "temperature" else columns[column.meaning]
+                scaled = (value - column.bias) / column.scale
+                raw = scaled if column.bounds is None else np.clip(np.round(scaled), *column.bounds)
+            if column.type in _INT24:
+                wide.append((column, raw))
+            else:
+                records[column.key] = raw
+        out = records.view(np.uint8).reshape(n, self.length)
+        for column, raw in wide:
+            word = raw.astype(np.int64) & 0xFFFFFF
+            shifts = (16, 8, 0) if column.big else (0, 8, 16)
+            for k, shift in enumerate(shifts):
+                out[:, column.offset + k] = (word >> shift) & 0xFF
+        return out
+
+
+def _per_sample_factor(layout: RecordLayout, rate_hz: float | None) -> tuple[float, float]:
+    """What multiplies a decoded gyro and accel value to make it a rate: the sample rate for an
+    increment, 1 for a rate."""
+    if layout.needs_rate and (rate_hz is None or rate_hz <= 0):
+        raise ValueError(f"{layout.name}: increments need the sample rate to become rates (got {rate_hz})")
+    gyro = float(rate_hz) if layout.gyro_output == "increment" and rate_hz else 1.0
+    accel = float(rate_hz) if layout.accel_output == "increment" and rate_hz else 1.0
+    return gyro, accel
+
+
+@dataclass(frozen=True)
+class _Column:
+    """One field as decoding and encoding see it."""
+
+    key: str
+    meaning: str
+    offset: int
+    type: str
+    big: bool
+    scale: float
+    bias: float
+    bounds: tuple[int, int] | None  # integer range, None for a float
 
 
 @dataclass(frozen=True)
 class _RecordPlan:
     """What decoding and encoding a record layout needs, worked out once per layout object."""
 
-    dtype: np.dtype[Any]
-    gyro_scales: tuple[tuple[str, float], ...]  # (meaning, raw → °/s)
-    accel_scales: tuple[tuple[str, float], ...]
+    dtype: np.dtype[Any]  # every field but the 24-bit ones, which are read byte by byte
+    columns: dict[str, _Column]
+    gyro_scales: tuple[tuple[str, float, float], ...]  # (key, scale, bias): raw → °/s, or ° per sample
+    accel_scales: tuple[tuple[str, float, float], ...]
+    temperature_key: str
     temperature_scale: float
+    temperature_bias: float
     status_scale: float | None
     has_sequence: bool
     from_dps: float
-    encoders: tuple[tuple[str, float, tuple[int, int] | None], ...]  # (meaning, scale, integer bounds)
+
+
+def _column(plan: _RecordPlan, records: U8, view: NDArray[Any], key: str) -> NDArray[Any]:
+    """The raw values of one field of every record (24-bit integers assembled from their bytes)."""
+    column = plan.columns[key]
+    if column.type not in _INT24:
+        return np.asarray(view[key])
+    part = records[:, column.offset : column.offset + 3].astype(np.int64)
+    high, low = (part[:, 0], part[:, 2]) if column.big else (part[:, 2], part[:, 0])
+    word = (high << 16) | (part[:, 1] << 8) | low
+    return (word ^ 0x800000) - 0x800000 if column.type == "i24" else word
 
 
 # Keyed by id() with the layout kept alive in the value, so an id is never reused while cached: hashing
@@ -214,45 +323,61 @@ def _record_plan(layout: RecordLayout) -> _RecordPlan:
         return cached[1]
     to_dps = math.degrees(1.0) if layout.gyro_units == "rad_s" else 1.0
 
-    def scale_of(meaning: str) -> float:
+    def spec_of(meaning: str) -> FieldSpec:
         spec = layout.field(meaning)
         assert spec is not None
-        return spec.scale
+        return spec
 
+    columns = {
+        spec.key: _Column(
+            key=spec.key,
+            meaning=spec.meaning,
+            offset=spec.offset,
+            type=spec.type,
+            big=(spec.endian or layout.endian) == "big",
+            scale=spec.scale,
+            bias=spec.bias,
+            bounds=_integer_bounds(spec.type) if _is_integer_type(spec.type) else None,
+        )
+        for spec in layout.fields
+    }
     status_spec = layout.field("status")
-    encoders: list[tuple[str, float, tuple[int, int] | None]] = []
-    for spec in layout.fields:
-        bounds = None
-        if _is_integer_type(spec.type):
-            info = np.iinfo(_TYPE_CODES[spec.type])
-            bounds = (int(info.min), int(info.max))
-        encoders.append((spec.meaning, spec.scale, bounds))
+    temperature = spec_of("temperature")
     plan = _RecordPlan(
         dtype=_record_dtype(layout),
-        gyro_scales=tuple((m, scale_of(m) * to_dps) for m in GYRO_MEANINGS),
-        accel_scales=tuple((m, scale_of(m)) for m in ACCEL_MEANINGS),
-        temperature_scale=scale_of("temperature"),
+        columns=columns,
+        gyro_scales=tuple((m, spec_of(m).scale * to_dps, spec_of(m).bias * to_dps) for m in GYRO_MEANINGS),
+        accel_scales=tuple((m, spec_of(m).scale, spec_of(m).bias) for m in ACCEL_MEANINGS),
+        temperature_key=temperature.key,
+        temperature_scale=temperature.scale,
+        temperature_bias=temperature.bias,
         status_scale=None if status_spec is None else status_spec.scale,
         has_sequence=layout.field("sequence") is not None,
         from_dps=math.radians(1.0) if layout.gyro_units == "rad_s" else 1.0,
-        encoders=tuple(encoders),
     )
     _PLANS[id(layout)] = (layout, plan)
     return plan
 
 
 class FrameLayout(RecordLayout):
-    """A serial IMU frame: header, fields, sequence counter width and checksum."""
+    """A serial IMU frame: header, fields, sequence counter, checksum and optional end bytes.
+
+    The counter wraps at 2^``sequence_bits``, or counts ``sequence_first`` … ``sequence_first`` +
+    ``sequence_modulus`` − 1 and then starts again (Bewis: 1 … 200).
+    """
 
     transport: Literal["serial"]
     header: str
-    sequence_bits: int = Field(ge=1, le=32)
+    sequence_bits: int | None = Field(default=None, ge=1, le=32)
+    sequence_modulus: int | None = Field(default=None, ge=2, le=1 << 32)
+    sequence_first: int = Field(default=0, ge=0)
     checksum: ChecksumSpec
+    end_bytes: str | None = None
 
-    @field_validator("header")
+    @field_validator("header", "end_bytes")
     @classmethod
-    def _hex_header(cls, value: str) -> str:
-        if not _parse_hex(value):
+    def _hex_bytes(cls, value: str | None) -> str | None:
+        if value is not None and not _parse_hex(value):
             raise ValueError("must have at least one byte")
         return value
 
@@ -261,7 +386,15 @@ class FrameLayout(RecordLayout):
         return _parse_hex(self.header)
 
     @property
-    def sequence_modulus(self) -> int:
+    def trailer_bytes(self) -> bytes:
+        return b"" if self.end_bytes is None else _parse_hex(self.end_bytes)
+
+    @property
+    def counter_modulus(self) -> int:
+        """How many counter values there are before the counter starts again."""
+        if self.sequence_modulus is not None:
+            return self.sequence_modulus
+        assert self.sequence_bits is not None
         return 1 << self.sequence_bits
 
 
@@ -287,20 +420,21 @@ class CanLayout(StrictModel):
         return self.payload_bytes + 1
 
     @property
-    def sequence_modulus(self) -> int:
+    def counter_modulus(self) -> int:
         return 1 << self.tag_bits
 
 
 def _record_dtype(layout: RecordLayout) -> np.dtype[Any]:
+    specs = [f for f in layout.fields if f.type not in _INT24]
     codes = []
-    for spec in layout.fields:
+    for spec in specs:
         order = ">" if (spec.endian or layout.endian) == "big" else "<"
         codes.append(order + _TYPE_CODES[spec.type])
     return np.dtype(
         {
-            "names": [f.meaning for f in layout.fields],
+            "names": [f.key for f in specs],
             "formats": codes,
-            "offsets": [f.offset for f in layout.fields],
+            "offsets": [f.offset for f in specs],
             "itemsize": layout.length,
         }
     )
@@ -454,6 +588,15 @@ def checksum_ok(layout: FrameLayout, frames: U8) -> NDArray[np.bool_]:
     return np.asarray(computed == _stored_checksums(layout, frames))
 
 
+def frame_ok(layout: FrameLayout, frames: U8) -> NDArray[np.bool_]:
+    """Which rows of ``frames`` are whole frames: a correct checksum and the end bytes in place."""
+    ok = checksum_ok(layout, frames)
+    trailer = layout.trailer_bytes
+    if trailer:
+        ok &= (frames[:, layout.length - len(trailer) :] == np.frombuffer(trailer, np.uint8)).all(axis=1)
+    return ok
+
+
 # --- loading and checking layouts ----------------------------------------------------------------
 
 
@@ -480,19 +623,22 @@ def _check_record(
     reserved: list[tuple[int, int, str]],
     required: tuple[str, ...],
 ) -> None:
-    """Fields inside the record, no overlaps, each required meaning exactly once."""
+    """Fields inside the record, no overlaps, each required meaning exactly once (temperature once per
+    channel), the validity rule and the model's temperature channel."""
     seen: dict[str, int] = {}
     spans = list(reserved)
     for i, spec in enumerate(layout.fields):
         key: PathKey = (*prefix, "fields", i)
-        if spec.meaning in seen:
+        if spec.channel is not None and spec.meaning != "temperature":
+            raise _fail(path, index, (*key, "channel"), "only a temperature field has a channel")
+        if spec.key in seen:
             raise _fail(
                 path,
                 index,
-                (*key, "meaning"),
-                f"{spec.meaning} appears twice (also fields[{seen[spec.meaning]}])",
+                (*key, "meaning" if spec.channel is None else "channel"),
+                f"{spec.key} appears twice (also fields[{seen[spec.key]}])",
             )
-        seen[spec.meaning] = i
+        seen[spec.key] = i
         size = _type_size(spec.type)
         if spec.offset + size > layout.length:
             raise _fail(
@@ -509,22 +655,83 @@ def _check_record(
                     (*key, "offset"),
                     f"bytes {spec.offset}..{spec.offset + size - 1} overlap {what}",
                 )
-        spans.append((spec.offset, spec.offset + size, f"fields[{i}] ({spec.meaning})"))
+        spans.append((spec.offset, spec.offset + size, f"fields[{i}] ({spec.key})"))
         if spec.meaning in ("status", "sequence") and not _is_integer_type(spec.type):
             raise _fail(path, index, (*key, "type"), f"{spec.meaning} must be an integer type")
+    meanings = {spec.meaning for spec in layout.fields}
     for meaning in required:
-        if meaning not in seen:
+        if meaning not in meanings:
             raise _fail(path, index, (*prefix, "fields"), f"a field with meaning {meaning} is required")
+    _check_temperatures(layout, path, index, prefix)
+    _check_validity(layout, path, index, prefix)
+
+
+def _check_temperatures(layout: RecordLayout, path: Path, index: dict[PathKey, int], prefix: PathKey) -> None:
+    temperatures = [(i, f) for i, f in enumerate(layout.fields) if f.meaning == "temperature"]
+    channels = [f.channel for _, f in temperatures]
+    if len(temperatures) > 1:
+        for i, spec in temperatures:
+            if spec.channel is None:
+                raise _fail(
+                    path,
+                    index,
+                    (*prefix, "fields", i, "meaning"),
+                    "with several temperature fields each needs a channel (a name)",
+                )
+        if layout.temperature_channel is None:
+            raise _fail(
+                path,
+                index,
+                (*prefix, "fields"),
+                f"with several temperature fields, temperature_channel must name the one that drives the "
+                f"model: one of {', '.join(map(str, channels))}",
+            )
+    if layout.temperature_channel is not None and layout.temperature_channel not in channels:
+        raise _fail(
+            path,
+            index,
+            (*prefix, "temperature_channel"),
+            f"must be the channel of a temperature field: one of {', '.join(str(c) for c in channels if c)}"
+            if any(channels)
+            else "no temperature field has a channel",
+        )
+
+
+def _check_validity(layout: RecordLayout, path: Path, index: dict[PathKey, int], prefix: PathKey) -> None:
+    valid = layout.valid
+    if valid is None:
+        return
+    if layout.field("status") is None:
+        raise _fail(path, index, (*prefix, "valid"), "needs a field with meaning status")
+    if valid.value & ~valid.mask:
+        raise _fail(
+            path, index, (*prefix, "valid", "value"), f"must have no bits outside mask {valid.mask:#x}"
+        )
+    if layout.status_ok & valid.mask != valid.value:
+        raise _fail(
+            path,
+            index,
+            (*prefix, "status_ok"),
+            f"{layout.status_ok:#x} is not valid by the layout's own rule (status & {valid.mask:#x} == "
+            f"{valid.value:#x})",
+        )
 
 
 def _check_frame(layout: FrameLayout, path: Path, index: dict[PathKey, int]) -> None:
     header = layout.header_bytes
-    if len(header) >= layout.length:
+    trailer = layout.trailer_bytes
+    if len(header) + len(trailer) >= layout.length:
         raise _fail(
-            path, index, ("header",), f"{len(header)} bytes leave no room in a {layout.length}-byte frame"
+            path,
+            index,
+            ("header",),
+            f"{len(header)} header and {len(trailer)} end bytes leave no room in a "
+            f"{layout.length}-byte frame",
         )
     spec = layout.checksum
     reserved = [(0, len(header), "the header")]
+    if trailer:
+        reserved.append((layout.length - len(trailer), layout.length, "the end bytes"))
     if spec.kind != "none":
         if not 0 <= spec.start < spec.end <= layout.length:
             raise _fail(
@@ -544,16 +751,47 @@ def _check_frame(layout: FrameLayout, path: Path, index: dict[PathKey, int]) -> 
             raise _fail(
                 path, index, ("checksum", "offset"), "the checksum must not lie inside the bytes it covers"
             )
+        for start, end, what in reserved[1:]:
+            if spec.offset < end and start < spec.offset + spec.width:
+                raise _fail(path, index, ("checksum", "offset"), f"the checksum overlaps {what}")
         reserved.append((spec.offset, spec.offset + spec.width, "the checksum"))
     _check_record(layout, path, index, (), reserved, (*_RECORD_REQUIRED, "sequence"))
+    _check_counter(layout, path, index)
+
+
+def _check_counter(layout: FrameLayout, path: Path, index: dict[PathKey, int]) -> None:
     seq = layout.field("sequence")
     assert seq is not None
-    if layout.sequence_bits > 8 * _type_size(seq.type):
+    if (layout.sequence_bits is None) == (layout.sequence_modulus is None):
         raise _fail(
             path,
             index,
-            ("sequence_bits",),
-            f"{layout.sequence_bits} bits do not fit the {seq.type} sequence field",
+            ("sequence_modulus" if layout.sequence_modulus is not None else "sequence_bits",),
+            "give exactly one of sequence_bits (a counter wrapping at 2^bits) and sequence_modulus "
+            "(one counting sequence_first … sequence_first + sequence_modulus − 1)",
+        )
+    low, high = _integer_bounds(seq.type)
+    if layout.sequence_bits is not None:
+        if layout.sequence_first:
+            raise _fail(
+                path, index, ("sequence_first",), "goes with sequence_modulus (a 2^bits counter starts at 0)"
+            )
+        if layout.sequence_bits > 8 * _type_size(seq.type):
+            raise _fail(
+                path,
+                index,
+                ("sequence_bits",),
+                f"{layout.sequence_bits} bits do not fit the {seq.type} sequence field",
+            )
+        return
+    last = layout.sequence_first + layout.counter_modulus - 1
+    if last > high or layout.sequence_first < low:
+        raise _fail(
+            path,
+            index,
+            ("sequence_modulus",),
+            f"counter values {layout.sequence_first}..{last} do not fit the {seq.type} sequence field "
+            f"({low}..{high})",
         )
 
 
@@ -623,12 +861,17 @@ def encode_frames(
     accel: F64,
     temperature_c: F64,
     status: NDArray[Any],
+    rate_hz: float | None = None,
 ) -> bytes:
-    """Frames for N samples (gyro in °/s, accel in g), sequence masked to the layout's width."""
-    sequence = np.asarray(seq, np.int64) & (layout.sequence_modulus - 1)
-    frames = layout.encode_records(gyro, accel, temperature_c, status, sequence)
+    """Frames for N samples (gyro in °/s, accel in g; ``rate_hz`` for a layout of increments), the
+    sample count ``seq`` as the layout's counter (wrapped, from ``sequence_first``)."""
+    sequence = np.asarray(seq, np.int64) % layout.counter_modulus + layout.sequence_first
+    frames = layout.encode_records(gyro, accel, temperature_c, status, sequence, rate_hz)
     header = layout.header_bytes
     frames[:, : len(header)] = np.frombuffer(header, np.uint8)
+    trailer = layout.trailer_bytes
+    if trailer:
+        frames[:, layout.length - len(trailer) :] = np.frombuffer(trailer, np.uint8)
     spec = layout.checksum
     if spec.kind != "none":
         values = compute_checksums(spec, frames).astype(_checksum_dtype(spec, layout.endian))
@@ -640,13 +883,14 @@ def encode_frames(
 class DecodedBlock:
     """The good frames of one :meth:`BlockDecoder.feed`, in stream order, and what it rejected."""
 
-    sequence: I64  # raw counter values (masked to the layout's width)
+    sequence: I64  # counter values from 0 (masked to the layout's width, or less sequence_first)
     gyro_dps: F64  # (N, 3)
     accel_g: F64  # (N, 3)
     temperature_c: F64
     status: I64
     frames: int
-    rejected: int
+    rejected: int  # invalid samples included
+    invalid: int
     resyncs: int
     stream_offset: I64  # where each good frame starts in the whole stream fed so far (bytes)
 
@@ -657,18 +901,23 @@ class DecodedBlock:
 class BlockDecoder:
     """Stateful, chunking-invariant decoder of a serial frame stream.
 
-    Counters (cumulative): ``frames`` good, ``rejected`` (a header followed by a bad checksum, which is
-    also how a truncated frame shows), ``resyncs`` (runs of bytes skipped to find the next frame;
-    one run may span several feeds), ``bytes`` fed.
+    Counters (cumulative): ``frames`` good, ``rejected`` (a header followed by a bad checksum or end
+    bytes, which is also how a truncated frame shows; a whole frame whose status marks it invalid or
+    whose counter is out of its range), ``invalid`` (of those, the ones the status marked), ``resyncs``
+    (runs of bytes skipped to find the next frame; one run may span several feeds), ``bytes`` fed.
+    ``rate_hz`` (samples/s) is needed by a layout of increments.
     """
 
-    def __init__(self, layout: FrameLayout) -> None:
+    def __init__(self, layout: FrameLayout, rate_hz: float | None = None) -> None:
+        _per_sample_factor(layout, rate_hz)
         self.layout = layout
+        self.rate_hz = rate_hz
         self._header = np.frombuffer(layout.header_bytes, np.uint8)
         self._tail = b""
         self._skipping = False
         self.frames = 0
         self.rejected = 0
+        self.invalid = 0
         self.resyncs = 0
         self.bytes = 0
 
@@ -690,7 +939,7 @@ class BlockDecoder:
             if complete.size
             else np.empty((0, length), np.uint8)
         )
-        ok = checksum_ok(self.layout, windows)
+        ok = frame_ok(self.layout, windows)
         accepted_rows = self._non_overlapping(complete, ok)
         accepted = complete[accepted_rows]
 
@@ -730,28 +979,41 @@ class BlockDecoder:
         frames = arr.reshape(-1, length)
         if not (frames[:, : self._header.size] == self._header).all():
             return None
-        if not checksum_ok(self.layout, frames).all():
+        if not frame_ok(self.layout, frames).all():
             return None
         self._tail = b""
         self._skipping = False
         return frames
 
     def _decoded(self, good: U8, *, frames: int, rejected: int, resyncs: int, offsets: I64) -> DecodedBlock:
-        decoded = self.layout.decode_records(good)
-        mask = self.layout.sequence_modulus - 1
+        layout = self.layout
+        decoded = layout.decode_records(good, self.rate_hz)
+        if layout.sequence_bits is not None:
+            sequence = decoded["sequence"] & (layout.counter_modulus - 1)
+            usable = decoded["valid"]
+        else:
+            sequence = decoded["sequence"] - layout.sequence_first
+            usable = decoded["valid"] & (sequence >= 0) & (sequence < layout.counter_modulus)
+        invalid = int(usable.size - np.count_nonzero(decoded["valid"]))
+        unusable = int(usable.size - np.count_nonzero(usable))
+        if unusable:
+            sequence, offsets = sequence[usable], offsets[usable]
+            decoded = {key: value[usable] for key, value in decoded.items() if key != "sequence"}
         block = DecodedBlock(
-            sequence=decoded["sequence"] & mask,
+            sequence=sequence,
             gyro_dps=decoded["gyro_dps"],
             accel_g=decoded["accel_g"],
             temperature_c=decoded["temperature_c"],
             status=decoded["status"],
-            frames=frames,
-            rejected=rejected,
+            frames=frames - unusable,
+            rejected=rejected + unusable,
+            invalid=invalid,
             resyncs=resyncs,
             stream_offset=offsets,
         )
-        self.frames += frames
-        self.rejected += rejected
+        self.frames += block.frames
+        self.rejected += block.rejected
+        self.invalid += invalid
         self.resyncs += resyncs
         return block
 

@@ -23,7 +23,7 @@ import errno
 import logging
 import os
 import threading
-from collections.abc import Callable, Mapping
+from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass
 from typing import Any, Protocol
 
@@ -58,11 +58,13 @@ class ImuBlock:
 
 @dataclass
 class ImuCounters:
-    """Cumulative: good ``frames``, ``rejected`` (checksum, truncated, incomplete or duplicate),
-    ``lost`` (sequence gaps), ``resyncs`` (runs of skipped bytes), ``bytes`` read."""
+    """Cumulative: good ``frames``, ``rejected`` (checksum, truncated, incomplete, duplicate, or marked
+    invalid by its status bits), ``invalid`` (of the rejected, those the status marked), ``lost``
+    (sequence gaps: a rejected frame leaves one), ``resyncs`` (runs of skipped bytes), ``bytes`` read."""
 
     frames: int = 0
     rejected: int = 0
+    invalid: int = 0
     lost: int = 0
     resyncs: int = 0
     bytes: int = 0
@@ -126,10 +128,10 @@ class ImuSource(Protocol):
 
 
 class SequenceUnwrapper:
-    """Unwraps a ``bits``-wide counter block by block; counts gaps and drops duplicates."""
+    """Unwraps a counter of ``modulus`` values (from 0) block by block; counts gaps and drops duplicates."""
 
-    def __init__(self, bits: int, rate_hz: float) -> None:
-        self.modulus = 1 << bits
+    def __init__(self, modulus: int, rate_hz: float) -> None:
+        self.modulus = modulus
         self.rate_hz = rate_hz
         self._last_raw: int | None = None
         self._last_unwrapped = 0
@@ -256,12 +258,12 @@ class SampleTimebase:
 class _StreamCore:
     """What both transports share: counters, unwrapping, times, listeners, the byte barrier."""
 
-    def __init__(self, rate_hz: float, sequence_bits: int, clock: Clock, read_policy: ReadPolicy) -> None:
+    def __init__(self, rate_hz: float, counter_modulus: int, clock: Clock, read_policy: ReadPolicy) -> None:
         self.rate_hz = rate_hz
         self.counters = ImuCounters()
         self._clock = clock
         self._read_policy = read_policy
-        self._unwrapper = SequenceUnwrapper(sequence_bits, rate_hz)
+        self._unwrapper = SequenceUnwrapper(counter_modulus, rate_hz)
         self._timebase = SampleTimebase(rate_hz)
         self._listeners: list[BlockListener] = []
         self._raw_listeners: list[RawListener] = []
@@ -393,11 +395,11 @@ class SerialImu(_StreamCore):
         read_policy: ReadPolicy = LAB_READ_POLICY,
     ) -> None:
         self.layout = load_layout(layout) if isinstance(layout, str) else layout
-        super().__init__(rate_hz, self.layout.sequence_bits, clock, read_policy)
+        super().__init__(rate_hz, self.layout.counter_modulus, clock, read_policy)
         self.temperature_resolution_c = self.layout.resolution("temperature")
         self.port_path = port_path
         self.baudrate = baudrate
-        self._decoder = BlockDecoder(self.layout)
+        self._decoder = BlockDecoder(self.layout, rate_hz)
         self._serial: serial.Serial | None = None
         self._pending: list[bytes] = []
         self._pending_bytes = 0
@@ -464,6 +466,7 @@ class SerialImu(_StreamCore):
         self._pending_bytes = 0
         decoded = self._decoder.feed(data)
         self.counters.rejected += decoded.rejected
+        self.counters.invalid += decoded.invalid
         self.counters.resyncs += decoded.resyncs
         offsets = decoded.stream_offset
         if offsets.size:
@@ -489,25 +492,41 @@ class SerialImu(_StreamCore):
 class CanAssembler:
     """Reassembles samples from CAN frames (vectorised per batch of frames).
 
-    A sample is complete when its frames arrive in id order with the same tag; frames of other ids are
-    ignored; any other run of the IMU's frames is one rejected (incomplete) sample. A trailing partial
-    sample waits for the next batch.
+    A sample is complete when its frames arrive in id order with the same tag; frames of other ids (or
+    of the other id format, 11-bit or 29-bit) are ignored; any other run of the IMU's frames is one
+    rejected (incomplete) sample. A trailing partial sample waits for the next batch. ``frame_ids`` and
+    ``extended_id`` stand in for the layout's (the station's ``arbitration_ids``).
     """
 
-    def __init__(self, layout: CanLayout) -> None:
+    def __init__(
+        self, layout: CanLayout, frame_ids: Sequence[int] | None = None, extended_id: bool | None = None
+    ) -> None:
+        ids = tuple(layout.frame_ids if frame_ids is None else frame_ids)
+        if len(ids) != len(layout.frame_ids) or len(set(ids)) != len(ids):
+            raise ValueError(f"{layout.name}: needs {len(layout.frame_ids)} distinct CAN ids (got {ids})")
         self.layout = layout
-        self._id_position = {frame_id: i for i, frame_id in enumerate(layout.frame_ids)}
+        self.frame_ids = ids
+        self.extended_id = layout.extended_id if extended_id is None else extended_id
+        self._id_position = {frame_id: i for i, frame_id in enumerate(ids)}
         self._held_positions = np.empty(0, np.int64)
         self._held_data = np.empty((0, layout.frame_bytes), np.uint8)
 
     def feed(
-        self, frame_ids: list[int], payloads: list[bytes]
+        self, frame_ids: list[int], payloads: list[bytes], extended: list[bool] | None = None
     ) -> tuple[NDArray[np.uint8], NDArray[np.int64], int]:
-        """Records (N × record length), their tags, and the number of incomplete samples rejected."""
+        """Records (N × record length), their tags, and the number of incomplete samples rejected.
+        ``extended``: each frame's id format (default: all the layout's)."""
         layout = self.layout
         width = layout.frame_bytes
         count = len(layout.frame_ids)
-        positions = np.array([self._id_position.get(i, -1) for i in frame_ids], np.int64)
+        formats = [self.extended_id] * len(frame_ids) if extended is None else extended
+        positions = np.array(
+            [
+                self._id_position.get(i, -1) if is_extended == self.extended_id else -1
+                for i, is_extended in zip(frame_ids, formats, strict=True)
+            ],
+            np.int64,
+        )
         ours = positions >= 0
         lengths = np.array([len(p) for p in payloads], np.int64)[ours]
         data = np.zeros((int(np.count_nonzero(ours)), width), np.uint8)
@@ -563,7 +582,8 @@ class CanImu(_StreamCore):
     ``bus`` is a ``can.BusABC`` (not shut down by :meth:`stop`) or the keyword arguments of
     ``can.Bus`` (the bus is created by :meth:`start` and shut down by :meth:`stop`). ``bytes`` count CAN
     data bytes; raw listeners get, per frame, ``id`` (4 bytes big-endian, bit 31 set for an extended
-    id), ``dlc`` (1 byte) and the data bytes.
+    id), ``dlc`` (1 byte) and the data bytes. ``frame_ids``/``extended_id`` replace the layout's ids
+    (the station's ``arbitration_ids``); frames on any other id are ignored.
     """
 
     def __init__(
@@ -574,14 +594,16 @@ class CanImu(_StreamCore):
         clock: Clock,
         *,
         read_policy: ReadPolicy = LAB_READ_POLICY,
+        frame_ids: Sequence[int] | None = None,
+        extended_id: bool | None = None,
     ) -> None:
         self.layout = load_can_layout(layout) if isinstance(layout, str) else layout
-        super().__init__(rate_hz, self.layout.tag_bits, clock, read_policy)
+        super().__init__(rate_hz, self.layout.counter_modulus, clock, read_policy)
         self.temperature_resolution_c = self.layout.record.resolution("temperature")
         self._bus_arg = bus
         self._bus: can.BusABC | None = None
         self._notifier: can.Notifier | None = None
-        self._assembler = CanAssembler(self.layout)
+        self._assembler = CanAssembler(self.layout, frame_ids, extended_id)
         self._inbox: collections.deque[can.Message] = collections.deque()
         self._lock = threading.Lock()
         self._drain_scheduled = False
@@ -633,15 +655,18 @@ class CanImu(_StreamCore):
             )
             for m, p in zip(messages, payloads, strict=True)
         )
-        records, tags, rejected = self._assembler.feed(ids, payloads)
-        self.counters.rejected += rejected
-        decoded = self.layout.record.decode_records(records)
+        records, tags, rejected = self._assembler.feed(ids, payloads, [m.is_extended_id for m in messages])
+        decoded = self.layout.record.decode_records(records, self.rate_hz)
+        valid = decoded["valid"]
+        invalid = int(valid.size - np.count_nonzero(valid))
+        self.counters.rejected += rejected + invalid
+        self.counters.invalid += invalid
         self._deliver(
             raw,
-            tags,
-            decoded["gyro_dps"],
-            decoded["accel_g"],
-            decoded["temperature_c"],
-            decoded["status"],
+            tags[valid],
+            decoded["gyro_dps"][valid],
+            decoded["accel_g"][valid],
+            decoded["temperature_c"][valid],
+            decoded["status"][valid],
             sum(len(p) for p in payloads),
         )

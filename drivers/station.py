@@ -14,6 +14,7 @@ from pydantic import Field, ValidationInfo, field_validator, model_validator
 
 from drivers.config import FieldValueError, StrictModel, load_model
 from drivers.espec import DEFAULT_TCP_PORT as ESPEC_TCP_PORT
+from drivers.frames import load_can_layout
 from drivers.regmap import PROFILES_DIR, builtin_profiles, profile_path
 from drivers.table import DEFAULT_TABLE_PROFILE
 
@@ -68,9 +69,16 @@ class CanTransport(StrictModel):
     interface: NonEmptyStr = "socketcan"
     channel: NonEmptyStr
     bitrate: Baudrate = 1_000_000
-    # The frame layout names the CAN ids of its frames; set these to override them (same order).
+    # The frame layout names the CAN ids of its frames; set these to override them (same order), with
+    # extended_id their format. Frames on any other id are ignored.
     arbitration_ids: list[Annotated[int, Field(ge=0, le=0x1FFFFFFF)]] | None = None
     extended_id: bool = False
+
+    @property
+    def id_format(self) -> bool | None:
+        """The id format the driver listens for: ``extended_id`` with ids of the station's own, else the
+        layout's (None)."""
+        return None if self.arbitration_ids is None else self.extended_id
 
     @model_validator(mode="after")
     def _ids_fit_the_id_format(self) -> CanTransport:
@@ -104,6 +112,19 @@ class Imu(StrictModel):
     @classmethod
     def _layout(cls, value: str, info: ValidationInfo) -> str:
         return _profile_reference(value, info, "imu")
+
+    @model_validator(mode="after")
+    def _one_id_per_can_frame(self) -> Imu:
+        transport = self.transport
+        if isinstance(transport, CanTransport) and transport.arbitration_ids is not None:
+            frames = len(load_can_layout(self.frame_layout).frame_ids)
+            if len(transport.arbitration_ids) != frames:
+                raise FieldValueError(
+                    ("transport", "arbitration_ids"),
+                    f"the layout {self.frame_layout!r} sends {frames} frames per sample: give {frames} ids, "
+                    "in the layout's frame order",
+                )
+        return self
 
 
 class TcpTransport(StrictModel):

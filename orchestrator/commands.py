@@ -236,6 +236,8 @@ def build_imu(imu_cfg: ImuConfig, clock: Clock, *, read_policy: ReadPolicy = LAB
             imu_cfg.rate_hz,
             clock,
             read_policy=read_policy,
+            frame_ids=imu_cfg.transport.arbitration_ids,
+            extended_id=imu_cfg.transport.id_format,
         )
     return SerialImu(
         imu_cfg.transport.port,

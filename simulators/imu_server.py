@@ -193,6 +193,7 @@ class SerialImuServer:
             samples.accel_g[sent],
             samples.temperature_c[sent],
             np.full(int(np.count_nonzero(sent)), layout.status_ok),
+            self.world.rate_hz,
         )
         self.counters.samples += int(np.count_nonzero(sent))
         self.counters.dropped_samples += int(sent.size - np.count_nonzero(sent))
@@ -330,12 +331,13 @@ class CanImuServer:
                 samples.temperature_c[sent],
                 np.full(n, layout.record.status_ok),
                 None,
+                self.world.rate_hz,
             )
             count = len(layout.frame_ids)
             frames = np.empty((n, count, layout.frame_bytes), np.uint8)
             payload_columns = [c for c in range(layout.frame_bytes) if c != layout.tag_offset]
             frames[:, :, payload_columns] = records.reshape(n, count, layout.payload_bytes)
-            frames[:, :, layout.tag_offset] = (sequence[sent] % layout.sequence_modulus)[:, None]
+            frames[:, :, layout.tag_offset] = (sequence[sent] % layout.counter_modulus)[:, None]
             rate = self.faults.frame_drop_rate
             dropped = self._drop_rng.random((n, count)) < rate if rate > 0 else np.zeros((n, count), bool)
             for sample in range(n):

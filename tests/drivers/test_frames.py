@@ -11,6 +11,7 @@ from hypothesis import strategies as st
 from drivers.config import ConfigError
 from drivers.frames import (
     _CRC_PAIR_MIN_ROWS,
+    PROFILE_DIR,
     BlockDecoder,
     FrameLayout,
     crc8,
@@ -21,6 +22,8 @@ from drivers.frames import (
 )
 
 SIM = load_layout("fogcal_sim")
+MOSTATECH = load_layout("mostatech")
+BEWIS = load_layout("bewis_bw_imu720")
 
 
 def as_rows(*messages: bytes) -> np.ndarray:
@@ -137,6 +140,7 @@ def test_a_run_of_garbage_over_several_feeds_is_one_resync() -> None:
 def run_in_chunks(
     layout: FrameLayout, stream: bytes, cuts: list[int]
 ) -> tuple[list[int], np.ndarray, tuple[int, ...]]:
+    """Sequence numbers, gyro values and counters of ``stream`` fed in pieces cut at ``cuts``."""
     decoder = BlockDecoder(layout)
     seqs: list[int] = []
     gyros = []
@@ -172,6 +176,168 @@ def test_chunked_corrupted_streams_decode_the_same_and_only_to_true_frames(
     # Every frame that comes out is one that went in, unaltered.
     np.testing.assert_array_equal(whole[1], gyro[whole[0]].astype(np.float32).astype(np.float64))
     assert len(set(whole[0])) == len(whole[0])
+
+
+@pytest.mark.parametrize("layout", [MOSTATECH, BEWIS], ids=lambda layout: layout.name)
+@settings(max_examples=40, deadline=None)
+@given(
+    cuts=st.lists(st.integers(0, 5_000), max_size=12),
+    junk=st.lists(st.tuples(st.integers(0, 5_000), st.binary(min_size=1, max_size=60)), max_size=4),
+    invalid=st.sets(st.integers(0, 59), max_size=5),
+)
+def test_vendor_layout_streams_decode_the_same_in_any_chunks(
+    layout: FrameLayout, cuts: list[int], junk: list[tuple[int, bytes]], invalid: set[int]
+) -> None:
+    seq, gyro, accel, temp, status = sim_samples(60, seed=2)
+    status = np.where(np.isin(seq, sorted(invalid)), 0x00, layout.status_ok)
+    clean = encode_frames(layout, seq, gyro, accel, temp, status)
+    stream = bytearray(clean)
+    for at, burst in junk:
+        at %= len(stream)
+        stream[at:at] = burst
+    whole = run_in_chunks(layout, bytes(stream), [])
+    chunked = run_in_chunks(layout, bytes(stream), cuts)
+    assert whole[0] == chunked[0] and whole[2] == chunked[2]
+    np.testing.assert_array_equal(whole[1], chunked[1])
+    reference = BlockDecoder(layout).feed(clean)
+    # A sample marked invalid never comes out (only Bewis has the status bits to mark one).
+    expected_invalid = len(invalid) if layout.valid is not None else 0
+    assert (reference.frames, reference.invalid) == (60 - expected_invalid, expected_invalid)
+    kept = dict(zip(reference.sequence.tolist(), reference.gyro_dps.tolist(), strict=True))
+    # Junk may hide frames or (weak checksums) pass a look-alike, but no good frame is altered.
+    for number, values in zip(whole[0], whole[1].tolist(), strict=True):
+        if number in kept:
+            assert values == kept[number]
+
+
+def field_layout(type_name: str, endian: str) -> FrameLayout:
+    """A 16-byte frame whose gyro_x is a 24-bit field at offset 3 (scale 1: values are the raw counts)."""
+    return FrameLayout.model_validate(
+        {
+            "transport": "serial",
+            "name": f"{type_name}_{endian}",
+            "length": 16,
+            "endian": "little",
+            "header": "A5",
+            "gyro_units": "dps",
+            "sequence_bits": 8,
+            "fields": [
+                {"meaning": "sequence", "offset": 1, "type": "u8"},
+                {"meaning": "gyro_x", "offset": 3, "type": type_name, "endian": endian},
+                {"meaning": "gyro_y", "offset": 6, "type": "i8"},
+                {"meaning": "gyro_z", "offset": 7, "type": "i8"},
+                {"meaning": "accel_x", "offset": 8, "type": "i8"},
+                {"meaning": "accel_y", "offset": 9, "type": "i8"},
+                {"meaning": "accel_z", "offset": 10, "type": "i8"},
+                {"meaning": "temperature", "offset": 11, "type": "i16"},
+            ],
+            "checksum": {"kind": "sum", "start": 1, "end": 15, "offset": 15},
+        }
+    )
+
+
+INT24_LAYOUTS = {(t, e): field_layout(t, e) for t in ("u24", "i24") for e in ("little", "big")}
+
+
+def packed_24(value: int, type_name: str, endian: str) -> bytes:
+    """A 24-bit field built with struct: three bytes of the 32-bit packing."""
+    code = "i" if type_name == "i24" else "I"
+    return struct.pack("<" + code, value)[:3] if endian == "little" else struct.pack(">" + code, value)[1:]
+
+
+@pytest.mark.parametrize(("type_name", "endian"), list(INT24_LAYOUTS))
+@settings(max_examples=40, deadline=None)
+@given(data=st.data())
+def test_24_bit_fields_decode_struct_built_frames(type_name: str, endian: str, data: st.DataObject) -> None:
+    low, high = (-(1 << 23), (1 << 23) - 1) if type_name == "i24" else (0, (1 << 24) - 1)
+    values = data.draw(st.lists(st.integers(low, high), min_size=1, max_size=20))
+    layout = INT24_LAYOUTS[(type_name, endian)]
+    frames = []
+    for k, value in enumerate(values):
+        body = bytearray(16)
+        body[0] = 0xA5
+        body[1] = k
+        body[3:6] = packed_24(value, type_name, endian)
+        body[15] = sum(body[1:15]) & 0xFF
+        frames.append(bytes(body))
+    block = BlockDecoder(layout).feed(b"".join(frames))
+    assert block.gyro_dps[:, 0].tolist() == [float(v) for v in values]
+    # The encoder is the decoder's inverse, and clips what does not fit.
+    gyro = np.zeros((len(values), 3))
+    gyro[:, 0] = values
+    zeros = np.zeros(len(values))
+    assert encode_frames(layout, np.arange(len(values)), gyro, gyro * 0, zeros, zeros) == b"".join(frames)
+    gyro[:, 0] = [high + 10.0] * len(values)
+    clipped = BlockDecoder(layout).feed(
+        encode_frames(layout, np.arange(len(values)), gyro, gyro * 0, zeros, zeros)
+    )
+    assert set(clipped.gyro_dps[:, 0].tolist()) == {float(high)}
+
+
+INCREMENTS = """transport: serial
+name: increments
+length: 26
+endian: big
+header: "5A"
+gyro_units: rad_s
+gyro_output: increment
+accel_output: increment
+sequence_bits: 16
+fields:
+  - {meaning: sequence, offset: 1, type: u16}
+  - {meaning: gyro_x, offset: 3, type: i24, scale: 1.0e-9}
+  - {meaning: gyro_y, offset: 6, type: i24, scale: 1.0e-9}
+  - {meaning: gyro_z, offset: 9, type: i24, scale: 1.0e-9}
+  - {meaning: accel_x, offset: 12, type: i24, scale: 1.0e-7}
+  - {meaning: accel_y, offset: 15, type: i24, scale: 1.0e-7}
+  - {meaning: accel_z, offset: 18, type: i24, scale: 1.0e-7}
+  - {meaning: temperature, offset: 21, type: i16, scale: 0.01}
+checksum: {kind: crc8, start: 1, end: 23, offset: 23}
+end_bytes: "0D 0A"
+"""
+
+
+def test_increments_become_rates_with_the_sample_rate(tmp_path: Path) -> None:
+    layout = load_layout(write_layout(tmp_path, INCREMENTS))
+    rate_hz = 400.0
+    # Δθ of 2e-5 rad and Δv of 2.5e-3 g₀·s per sample at 400 Hz, built with struct (big-endian 24-bit).
+    dtheta, dv = 20_000, 25_000
+    body = struct.pack(">H", 7) + struct.pack(">i", dtheta)[1:] * 3 + struct.pack(">i", dv)[1:] * 3
+    body += struct.pack(">h", 2512)
+    frame = b"\x5a" + body + bytes([int(crc8(as_rows(body))[0])]) + b"\r\n"
+    assert len(frame) == layout.length
+    block = BlockDecoder(layout, rate_hz).feed(frame)
+    np.testing.assert_allclose(block.gyro_dps[0], [np.degrees(2e-5) * rate_hz] * 3, rtol=1e-12)
+    np.testing.assert_allclose(block.accel_g[0], [2.5e-3 * rate_hz] * 3, rtol=1e-12)
+    assert block.temperature_c[0] == pytest.approx(25.12)
+    assert (
+        encode_frames(
+            layout, np.array([7]), block.gyro_dps, block.accel_g, np.array([25.12]), np.zeros(1), rate_hz
+        )
+        == frame
+    )
+    with pytest.raises(ValueError, match="increments need the sample rate"):
+        BlockDecoder(layout)
+
+
+def test_several_temperatures_and_the_one_that_drives_the_model() -> None:
+    assert BEWIS.temperature_channel == "gyro_x"
+    assert BEWIS.resolution("temperature") == 0.0625
+    frames = bytearray(
+        encode_frames(
+            BEWIS, np.arange(2), np.zeros((2, 3)), np.zeros((2, 3)), np.full(2, 30.0), np.full(2, 255)
+        )
+    )
+    # The other channels read differently: only the gyro X temperature (offset 28) comes out.
+    for offset in (30, 32, 34, 36, 38):
+        frames[offset : offset + 2] = struct.pack("<h", -800)
+        frames[42 + offset : 42 + offset + 2] = struct.pack("<h", -800)
+    for start in (0, 42):
+        frames[start + 40] = 0
+        for b in frames[start + 4 : start + 40]:
+            frames[start + 40] ^= b
+    block = BlockDecoder(BEWIS).feed(bytes(frames))
+    assert block.temperature_c.tolist() == [30.0, 30.0]
 
 
 @settings(max_examples=100, deadline=None)
@@ -277,8 +443,95 @@ def test_bad_layouts_give_one_line_errors(tmp_path: Path, change: tuple[str, str
     assert where in message
 
 
+@pytest.mark.parametrize(
+    ("builtin", "change", "where"),
+    [
+        (
+            "mostatech",
+            ("accel_y, offset: 4, type: i24", "accel_y, offset: 3, type: i24"),
+            ":26: fields[1].offset: bytes 3..5 overlap fields[0] (accel_x)",
+        ),
+        (
+            "bewis_bw_imu720",
+            ('end_bytes: "BB"', 'end_bytes: ""'),
+            ":18: end_bytes: must have at least one byte",
+        ),
+        (
+            "bewis_bw_imu720",
+            ("end: 40, offset: 40", "end: 40, offset: 41"),
+            ":40: checksum.offset: the checksum overlaps the end bytes",
+        ),
+        (
+            "bewis_bw_imu720",
+            ("channel: accel_z, offset: 38", "channel: accel_z, offset: 40"),
+            ":39: fields[13].offset: bytes 40..41 overlap the end bytes",
+        ),
+        (
+            "bewis_bw_imu720",
+            ("sequence_modulus: 200", "sequence_modulus: 256"),
+            ":22: sequence_modulus: counter values 1..256 do not fit the u8 sequence field (0..255)",
+        ),
+        ("bewis_bw_imu720", ("sequence_modulus: 200", "sequence_modulus: 1"), ":22: sequence_modulus:"),
+        (
+            "bewis_bw_imu720",
+            ("sequence_first: 1", "sequence_first: 1\nsequence_bits: 8"),
+            ":22: sequence_modulus: give exactly one of sequence_bits",
+        ),
+        ("bewis_bw_imu720", ('end_bytes: "BB"', 'end_byte: "BB"'), ":18: end_byte: unknown key"),
+        (
+            "bewis_bw_imu720",
+            ("temperature_channel: gyro_x", "temperature_channel: gyro_w"),
+            ":24: temperature_channel: must be the channel of a temperature field: one of gyro_x, gyro_y",
+        ),
+        (
+            "bewis_bw_imu720",
+            ("temperature_channel: gyro_x\n", ""),
+            ":24: fields: with several temperature fields, temperature_channel must name the one",
+        ),
+        (
+            "bewis_bw_imu720",
+            ("valid: {mask: 0xFF, value: 0xFF}", "valid: {mask: 0x0F, value: 0xFF}"),
+            ":21: valid.value: must have no bits outside mask 0xf",
+        ),
+        (
+            "bewis_bw_imu720",
+            ("status_ok: 0xFF", "status_ok: 0x7F"),
+            ":20: status_ok: 0x7f is not valid by the layout's own rule",
+        ),
+    ],
+)
+def test_bad_vendor_layouts_give_one_line_errors(
+    tmp_path: Path, builtin: str, change: tuple[str, str], where: str
+) -> None:
+    text = (PROFILE_DIR / f"{builtin}.yaml").read_text()
+    assert change[0] in text
+    path = write_layout(tmp_path, text.replace(*change))
+    with pytest.raises(ConfigError) as info:
+        load_layout(path)
+    message = str(info.value)
+    assert "\n" not in message and message.startswith(str(path))
+    assert where in message
+
+
+def test_selecting_another_temperature_channel_reads_that_one() -> None:
+    accel_z = BEWIS.model_copy(update={"temperature_channel": "accel_z"})
+    frames = bytearray(
+        encode_frames(
+            BEWIS, np.arange(1), np.zeros((1, 3)), np.zeros((1, 3)), np.full(1, 30.0), np.full(1, 255)
+        )
+    )
+    frames[38:40] = struct.pack("<h", -800)
+    frames[40] = 0
+    for b in frames[4:40]:
+        frames[40] ^= b
+    assert BlockDecoder(accel_z).feed(bytes(frames)).temperature_c.tolist() == [-50.0]
+    assert BlockDecoder(BEWIS).feed(bytes(frames)).temperature_c.tolist() == [30.0]
+
+
 def test_unknown_builtin_layout_names_the_built_in_ones() -> None:
-    with pytest.raises(ConfigError, match="built in: fogcal_sim, fogcal_sim_can, kvh1750"):
+    with pytest.raises(
+        ConfigError, match="built in: bewis_bw_imu720, fogcal_sim, fogcal_sim_can, kvh1750, mostatech"
+    ):
         load_layout("kvh9999")
 
 

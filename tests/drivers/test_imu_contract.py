@@ -1,7 +1,8 @@
-"""One contract for every ImuSource: SerialImu over a real pty and CanImu over the python-can virtual
-bus, each against its simulated server, on both clocks: driven like a dry-run (virtual clock, byte
-barrier, the barrier's read policy) and like a lab (real clock, the server sending as time passes, the
-lab's read policy). Sample times use the exact anchor on both, so every sample's time can be checked."""
+"""One contract for every ImuSource: SerialImu over a real pty (with the simulated IMU's own layout and
+with the built-in vendor layouts) and CanImu over the python-can virtual bus, each against its
+simulated server, on both clocks: driven like a dry-run (virtual clock, byte barrier, the barrier's read
+policy) and like a lab (real clock, the server sending as time passes, the lab's read policy). Sample
+times use the exact anchor on both, so every sample's time can be checked."""
 
 import asyncio
 import contextlib
@@ -14,6 +15,7 @@ import numpy as np
 import pytest
 
 from drivers.clock import NS_PER_S, Clock, RealClock, VirtualClock
+from drivers.frames import RecordLayout, load_can_layout, load_layout
 from drivers.imu import LAB_READ_POLICY, CanImu, ImuBlock, ImuSource, SampleTimebase, SerialImu
 from simulators.imu_server import (
     CanImuServer,
@@ -34,9 +36,19 @@ REAL_TICK_S = 0.01
 _channels = itertools.count()
 
 
+# (transport, layout): the simulated IMU's own serial and CAN layouts, and vendor layouts on a pty.
+KINDS = {
+    "serial": ("serial", "fogcal_sim"),
+    "can": ("can", "fogcal_sim_can"),
+    "mostatech": ("serial", "mostatech"),
+    "bewis_bw_imu720": ("serial", "bewis_bw_imu720"),
+}
+
+
 @dataclass
 class Rig:
     kind: str
+    layout: RecordLayout
     clock: Clock
     world: World
     server: SerialImuServer | CanImuServer
@@ -72,16 +84,20 @@ class Rig:
 
 
 async def make_rig(kind: str, clock_kind: str, faults: ImuFaults | None = None) -> Rig:
+    transport, layout_name = KINDS[kind]
     world = World(default_truth(), SEED, START_NS)
     virtual = clock_kind == "virtual"
     clock: Clock = VirtualClock(START_NS) if virtual else RealClock(START_NS - time.time_ns())
     policy = BARRIER_READ_POLICY if virtual else LAB_READ_POLICY
     source: ImuSource
     server: SerialImuServer | CanImuServer
-    if kind == "serial":
-        server = SerialImuServer(world, faults=faults)
-        source = SerialImu(server.slave_path, 921600, "fogcal_sim", world.rate_hz, clock, read_policy=policy)
+    layout: RecordLayout
+    if transport == "serial":
+        layout = load_layout(layout_name)
+        server = SerialImuServer(world, layout, faults=faults)
+        source = SerialImu(server.slave_path, 921600, layout, world.rate_hz, clock, read_policy=policy)
     else:
+        layout = load_can_layout(layout_name).record
         channel = f"imu-contract-{next(_channels)}"
         server = CanImuServer(world, channel, faults=faults)
         source = CanImu(
@@ -92,7 +108,7 @@ async def make_rig(kind: str, clock_kind: str, faults: ImuFaults | None = None) 
             read_policy=policy,
         )
     source.set_anchor(START_NS, 0)
-    rig = Rig(kind, clock, world, server, source, [], [])
+    rig = Rig(kind, layout, clock, world, server, source, [], [])
     source.add_listener(rig.blocks.append)
     source.add_raw_listener(rig.raw.append)
     await source.start()
@@ -103,7 +119,7 @@ async def make_rig(kind: str, clock_kind: str, faults: ImuFaults | None = None) 
     return rig
 
 
-@pytest.fixture(params=["serial", "can"])
+@pytest.fixture(params=list(KINDS))
 def kind(request: pytest.FixtureRequest) -> str:
     return str(request.param)
 
@@ -125,19 +141,32 @@ def truth(n: int) -> object:
 
 
 def assert_values_match(rig: Rig, seq: np.ndarray) -> None:
+    """Each sample is the truth as its layout carries it: to within half a count of an integer field
+    (float32 rounding of a float one), and bit for bit what the layout's own codec makes of it."""
     expected = truth(int(seq.max()) + 1)
+    layout = rig.layout
     np.testing.assert_array_equal(rig.joined("t_ns"), expected.t_ns[seq])  # type: ignore[attr-defined]
-    np.testing.assert_array_equal(
-        rig.joined("gyro_dps"),
-        expected.gyro_dps[seq].astype(np.float32),  # type: ignore[attr-defined]
+    carried = layout.decode_records(
+        layout.encode_records(
+            expected.gyro_dps[seq],  # type: ignore[attr-defined]
+            expected.accel_g[seq],  # type: ignore[attr-defined]
+            expected.temperature_c[seq],  # type: ignore[attr-defined]
+            np.full(seq.size, layout.status_ok),
+            np.zeros(seq.size, np.int64),
+            rig.world.rate_hz,
+        ),
+        rig.world.rate_hz,
     )
-    np.testing.assert_array_equal(
-        rig.joined("accel_g"),
-        expected.accel_g[seq].astype(np.float32),  # type: ignore[attr-defined]
-    )
-    temperature = expected.temperature_c[seq]  # type: ignore[attr-defined]
-    assert np.max(np.abs(rig.joined("temperature_c") - temperature)) <= 0.005 + 1e-9
-    assert set(rig.joined("status").tolist()) == {0x77}
+    for name, meaning in (("gyro_dps", "gyro_x"), ("accel_g", "accel_x"), ("temperature_c", "temperature")):
+        got = rig.joined(name)
+        np.testing.assert_array_equal(got, carried[name])
+        true = getattr(expected, name)[seq]
+        # float32 rounding, or half a count (in °/s for a gyro in rad/s)
+        step = layout.resolution(meaning) * (
+            180 / np.pi if name == "gyro_dps" and layout.gyro_units == "rad_s" else 1
+        )
+        assert np.all(np.abs(got - true) <= step / 2 + np.abs(true) * 2.0**-24 + 1e-9)
+    assert set(rig.joined("status").tolist()) == {layout.status_ok}
 
 
 async def test_every_sample_arrives_in_order_with_its_values_and_time(rig: Rig) -> None:
@@ -155,9 +184,11 @@ async def test_raw_bytes_reach_the_raw_listeners(rig: Rig) -> None:
     await rig.run(0.5)
     raw = b"".join(rig.raw)
     frames = rig.source.counters.frames
-    if rig.kind == "serial":
-        assert len(raw) == rig.server.counters.bytes_sent == frames * 40
-        assert raw[:4] == bytes.fromhex("FCA11B5E")
+    if isinstance(rig.server, SerialImuServer):
+        layout = rig.server.layout
+        assert len(raw) == rig.server.counters.bytes_sent == frames * layout.length
+        assert raw.startswith(layout.header_bytes)
+        assert raw[layout.length - len(layout.trailer_bytes) : layout.length] == layout.trailer_bytes
     else:
         assert len(raw) == frames * 4 * (4 + 1 + 8)
         assert raw[:5] == bytes.fromhex("0000018008")

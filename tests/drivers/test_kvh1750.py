@@ -109,7 +109,7 @@ def test_truncated_frames_and_garbage_between_frames_resynchronise() -> None:
 
 
 def test_seven_bit_sequence_unwraps_and_counts_a_lost_frame() -> None:
-    unwrapper = SequenceUnwrapper(7, 1000.0)
+    unwrapper = SequenceUnwrapper(128, 1000.0)
     raw = np.array([125, 126, 127, 0, 1, 3, 4])  # 2 lost
     unwrapped, keep, lost = unwrapper.unwrap(raw, None)
     assert unwrapped.tolist() == [125, 126, 127, 128, 129, 131, 132]
@@ -120,7 +120,7 @@ def test_seven_bit_sequence_unwraps_and_counts_a_lost_frame() -> None:
 
 def test_a_long_drop_out_is_resolved_by_arrival_times() -> None:
     rate = 1000.0
-    unwrapper = SequenceUnwrapper(7, rate)
+    unwrapper = SequenceUnwrapper(128, rate)
     t0 = 1_000_000_000
     _first, _, _ = unwrapper.unwrap(np.arange(0, 10), t0)
     # 1000 frames (7.8 wraps) go missing; the next block's counters alone would suggest a gap of 6.
@@ -133,7 +133,7 @@ def test_a_long_drop_out_is_resolved_by_arrival_times() -> None:
 
 
 def test_a_block_read_late_adds_no_wraps() -> None:
-    unwrapper = SequenceUnwrapper(7, 1000.0)
+    unwrapper = SequenceUnwrapper(128, 1000.0)
     unwrapper.unwrap(np.arange(0, 5), 0)
     # 500 frames arrive together, read 500 ms after the previous block: their own steps explain it.
     block = np.arange(5, 505)
@@ -142,7 +142,7 @@ def test_a_block_read_late_adds_no_wraps() -> None:
 
 
 def test_duplicates_are_dropped_and_counted() -> None:
-    unwrapper = SequenceUnwrapper(32, 200.0)
+    unwrapper = SequenceUnwrapper(1 << 32, 200.0)
     unwrapped, keep, lost = unwrapper.unwrap(np.array([7, 8, 8, 9]), None)
     assert unwrapped.tolist() == [7, 8, 9] and keep.tolist() == [True, True, False, True] and lost == 0
 

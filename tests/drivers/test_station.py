@@ -102,8 +102,9 @@ def test_transports_and_operators(tmp_path: Path) -> None:
     text = (
         MINIMAL.replace(
             "transport: {kind: serial, port: /dev/pts/9}",
-            "transport: {kind: can, interface: virtual, channel: t1, arbitration_ids: [0x101, 0x102]}",
+            "transport: {kind: can, interface: virtual, channel: t1, arbitration_ids: [0x101, 0x102, 3, 4]}",
         )
+        .replace("frame_layout: fogcal_sim", "frame_layout: fogcal_sim_can")
         .replace(
             "transport: {kind: tcp, host: 127.0.0.1, port: 15020}", "transport: {kind: rtu, port: /dev/pts/3}"
         )
@@ -114,7 +115,7 @@ def test_transports_and_operators(tmp_path: Path) -> None:
     )
     station = _load(tmp_path, text)
     assert station.imu.transport == CanTransport(
-        kind="can", interface="virtual", channel="t1", bitrate=1_000_000, arbitration_ids=[0x101, 0x102]
+        kind="can", interface="virtual", channel="t1", bitrate=1_000_000, arbitration_ids=[0x101, 0x102, 3, 4]
     )
     assert station.chamber.transport == RtuTransport(kind="rtu", port="/dev/pts/3")
     assert (station.chamber.transport.parity, station.chamber.transport.stopbits) == ("N", 1)
@@ -246,12 +247,21 @@ def test_bad_station_files(tmp_path: Path, old: str, new: str, line: int, field:
 def test_can_ids_must_fit_the_id_format(tmp_path: Path) -> None:
     text = MINIMAL.replace(
         "transport: {kind: serial, port: /dev/pts/9}",
-        "transport: {kind: can, channel: c, arbitration_ids: [0x100, 0x900]}",
-    )
+        "transport: {kind: can, channel: c, arbitration_ids: [0x100, 0x900, 0x101, 0x102]}",
+    ).replace("frame_layout: fogcal_sim", "frame_layout: fogcal_sim_can")
     _fails(tmp_path, text, 8, "imu.transport.arbitration_ids[1]", "extended_id")
-    extended = text.replace("0x900]}", "0x900], extended_id: true}")
+    extended = text.replace("0x102]}", "0x102], extended_id: true}")
     transport = _load(tmp_path, extended).imu.transport
-    assert isinstance(transport, CanTransport) and transport.arbitration_ids == [0x100, 0x900]
+    assert isinstance(transport, CanTransport) and transport.arbitration_ids == [0x100, 0x900, 0x101, 0x102]
+    assert transport.id_format is True
+
+
+def test_can_ids_are_one_per_frame_of_the_layout(tmp_path: Path) -> None:
+    text = MINIMAL.replace(
+        "transport: {kind: serial, port: /dev/pts/9}",
+        "transport: {kind: can, channel: c, arbitration_ids: [0x100, 0x101]}",
+    ).replace("frame_layout: fogcal_sim", "frame_layout: fogcal_sim_can")
+    _fails(tmp_path, text, 8, "imu.transport.arbitration_ids", "sends 4 frames per sample: give 4 ids")
 
 
 def test_safe_state_off_needs_no_set_point(tmp_path: Path) -> None:
