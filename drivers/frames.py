@@ -27,6 +27,8 @@ from pydantic import Field, field_validator
 from drivers.config import ConfigError, PathKey, StrictModel, format_field, line_of, read_yaml, validate_data
 
 PROFILE_DIR = Path(__file__).parent / "profiles" / "imu"
+# The simulated IMU's own layout: what a dry-run and ``fogcal simulate`` send unless told otherwise.
+SIMULATED_LAYOUT = "fogcal_sim"
 
 FieldType = Literal["u8", "i8", "u16", "i16", "u24", "i24", "u32", "i32", "f32", "f64"]
 Meaning = Literal[

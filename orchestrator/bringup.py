@@ -404,7 +404,10 @@ class _ImuTally:
 
     def line(self, imu: ImuSource, period_s: float) -> str:
         counters = imu.counters
-        seen = f"rejected {counters.rejected}, lost {counters.lost}, resyncs {counters.resyncs}"
+        seen = (
+            f"rejected {counters.rejected}, lost {counters.lost}, resyncs {counters.resyncs}, "
+            f"invalid {counters.invalid} (status bits; counted in rejected)"
+        )
         if self.frames == 0:
             return f"imu: no frames in {period_s:.3g} s ({counters.bytes} bytes read); {seen}"
         n = self.frames
@@ -454,7 +457,8 @@ def imu_stream(station_path: Path, seconds: float | None, show: Show) -> str:
         c = imu.counters
         return (
             f"imu: {frames} frames in {elapsed_s:.1f} s ({frames / elapsed_s:.1f} frames/s; the station says "
-            f"{station.imu.rate_hz:g}), rejected {c.rejected}, lost {c.lost}, resyncs {c.resyncs}"
+            f"{station.imu.rate_hz:g}), rejected {c.rejected}, lost {c.lost}, resyncs {c.resyncs}, "
+            f"invalid {c.invalid}"
         )
 
     async def make_safe() -> bool:

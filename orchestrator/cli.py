@@ -45,6 +45,15 @@ def _add_table_profile_option(p: argparse.ArgumentParser) -> None:
     )
 
 
+def _add_imu_layout_option(p: argparse.ArgumentParser) -> None:
+    p.add_argument(
+        "--imu-layout",
+        metavar="NAME",
+        help="the simulated IMU's serial frame layout: a built-in name or YAML file, sent at the truth's "
+        "rate_hz (default: fogcal_sim)",
+    )
+
+
 def _existing_dir(text: str) -> Path:
     path = Path(text)
     if not path.is_dir():
@@ -98,6 +107,7 @@ def _cmd_run(args: argparse.Namespace) -> int:
 
 
 def _cmd_dry_run(args: argparse.Namespace) -> int:
+    from drivers.frames import SIMULATED_LAYOUT
     from drivers.table import DEFAULT_TABLE_PROFILE
     from orchestrator.simlab import dry_run
 
@@ -111,6 +121,7 @@ def _cmd_dry_run(args: argparse.Namespace) -> int:
         chamber=args.chamber,
         lab_timing=args.lab_timing,
         table_profile=args.table_profile or DEFAULT_TABLE_PROFILE,
+        imu_layout=args.imu_layout or SIMULATED_LAYOUT,
     )
     return _campaign_ended(outcome)
 
@@ -142,6 +153,7 @@ def _cmd_status(args: argparse.Namespace) -> int:
 
 
 def _cmd_simulate(args: argparse.Namespace) -> int:
+    from drivers.frames import SIMULATED_LAYOUT
     from drivers.table import DEFAULT_TABLE_PROFILE
     from orchestrator.simlab import simulate
 
@@ -151,6 +163,7 @@ def _cmd_simulate(args: argparse.Namespace) -> int:
         speed=args.speed,
         chamber=args.chamber,
         table_profile=args.table_profile or DEFAULT_TABLE_PROFILE,
+        imu_layout=args.imu_layout or SIMULATED_LAYOUT,
     )
     print(f"fogcal simulate: stopped; {summary}", file=sys.stderr)
     return ExitCode.OK
@@ -292,6 +305,7 @@ def build_parser() -> argparse.ArgumentParser:
         "a seeded latency and jitter (slower; a resume keeps it)",
     )
     _add_table_profile_option(p)
+    _add_imu_layout_option(p)
 
     p = add("resume", _cmd_resume, "Resume an interrupted campaign where it stopped.")
     p.add_argument("dir", type=_existing_dir, help="campaign directory")
@@ -308,6 +322,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--speed", type=float, default=1.0, help="simulated seconds per real second (default: 1)")
     _add_chamber_option(p)
     _add_table_profile_option(p)
+    _add_imu_layout_option(p)
 
     p = add("report", _cmd_report, "Write DIR/report.html: the calibration report (self-contained HTML).")
     p.add_argument("dir", type=_existing_dir, help="campaign directory")

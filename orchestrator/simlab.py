@@ -24,6 +24,7 @@ import yaml
 from drivers.clock import NS_PER_S, Clock, RealClock, Timer, VirtualClock
 from drivers.config import validate_data
 from drivers.errors import UsageError
+from drivers.frames import SIMULATED_LAYOUT
 from drivers.imu import LAB_READ_POLICY
 from drivers.operator import FixtureOperator, Operator, OperatorResponse, PoseRequest
 from drivers.station import Station
@@ -234,6 +235,7 @@ def _new_lab(
     pose: str | None = None,
     chamber: str = "modbus",
     table_profile: str = DEFAULT_TABLE_PROFILE,
+    imu_layout: str = SIMULATED_LAYOUT,
 ) -> SimLab:
     faults = faults or LabFaults()
     lab = SimLab(
@@ -246,6 +248,7 @@ def _new_lab(
         imu_faults=faults.imu,
         chamber_protocol=chamber,
         table_profile=table_profile,
+        imu_layout=imu_layout,
     )
     lab.fixture.wrong_poses.extend(faults.wrong_poses)
     return lab
@@ -359,12 +362,14 @@ def run_dry_campaign(
     chamber: str = "modbus",
     lab_timing: bool = False,
     table_profile: str = DEFAULT_TABLE_PROFILE,
+    imu_layout: str = SIMULATED_LAYOUT,
 ) -> Outcome:
     """A dry-run campaign in ``out_dir``: how it ended; bad input raises before anything is sent to the
     lab. ``on_lab`` sees the simulated lab after the run, before its servers stop (e.g.
     ``lab.table.command_log``); ``wrap_operator`` may stand in for the person (e.g. one who answers a
     pause); ``chamber`` is the simulated chamber's protocol (``modbus``: a Watlow F4T, ``espec_p300``);
-    ``lab_timing`` runs the lab's timing (``--lab-timing``); ``table_profile`` is the simulated table's."""
+    ``lab_timing`` runs the lab's timing (``--lab-timing``); ``table_profile`` is the simulated table's,
+    ``imu_layout`` the simulated IMU's frame layout (sent at the truth's ``rate_hz``)."""
     if operator not in OPERATOR_MODES:
         raise UsageError(f"--operator {operator!r}: allowed: {', '.join(OPERATOR_MODES)}")
     _check_chamber(chamber)
@@ -377,7 +382,9 @@ def run_dry_campaign(
 
     async def main() -> Outcome:
         clock = VirtualClock(epoch_ns, max_step_s=DRY_RUN_MAX_STEP_S)
-        lab = _new_lab(truth, seed, clock, faults, chamber=chamber, table_profile=table_profile)
+        lab = _new_lab(
+            truth, seed, clock, faults, chamber=chamber, table_profile=table_profile, imu_layout=imu_layout
+        )
         await lab.start()
         try:
             # The lab is listening but nothing has been sent to it: refuse before any command.
@@ -434,6 +441,7 @@ def dry_run(
     chamber: str = "modbus",
     lab_timing: bool = False,
     table_profile: str = DEFAULT_TABLE_PROFILE,
+    imu_layout: str = SIMULATED_LAYOUT,
 ) -> Outcome:
     """``fogcal dry-run``."""
     truth = load_truth(truth_path) if truth_path is not None else None
@@ -447,6 +455,7 @@ def dry_run(
         chamber=chamber,
         lab_timing=lab_timing,
         table_profile=table_profile,
+        imu_layout=imu_layout,
     )
 
 
@@ -486,6 +495,7 @@ def resume_dry_run(campaign: Campaign, journal: Journal, *, faults: LabFaults | 
             pose=pose,
             chamber=campaign.station.chamber.protocol,
             table_profile=campaign.station.table.profile,
+            imu_layout=campaign.station.imu.frame_layout,
         )
         await lab.start()
         try:
@@ -517,6 +527,7 @@ def simulate(
     speed: float,
     chamber: str = "modbus",
     table_profile: str = DEFAULT_TABLE_PROFILE,
+    imu_layout: str = SIMULATED_LAYOUT,
 ) -> str:
     """``fogcal simulate``: the simulated station as a long-lived process in scaled real time.
 
@@ -536,7 +547,9 @@ def simulate(
         for signum in (signal.SIGINT, signal.SIGTERM):
             loop.add_signal_handler(signum, stop.set)
         clock = RealClock(speed=speed)
-        lab = SimLab(truth, seed, clock, chamber_protocol=chamber, table_profile=table_profile)
+        lab = SimLab(
+            truth, seed, clock, chamber_protocol=chamber, table_profile=table_profile, imu_layout=imu_layout
+        )
         try:
             await lab.start()
             lab.start_realtime_imu()

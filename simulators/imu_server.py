@@ -21,7 +21,14 @@ import numpy as np
 from numpy.typing import NDArray
 
 from drivers.clock import Clock
-from drivers.frames import CanLayout, FrameLayout, encode_frames, load_can_layout, load_layout
+from drivers.frames import (
+    SIMULATED_LAYOUT,
+    CanLayout,
+    FrameLayout,
+    encode_frames,
+    load_can_layout,
+    load_layout,
+)
 from simulators.world import ImuTruthSamples, World
 
 
@@ -121,7 +128,7 @@ class SerialImuServer:
     """The simulated IMU behind a pty: a reader opens :attr:`slave_path` like a serial port."""
 
     def __init__(
-        self, world: World, layout: FrameLayout | str = "fogcal_sim", *, faults: ImuFaults | None = None
+        self, world: World, layout: FrameLayout | str = SIMULATED_LAYOUT, *, faults: ImuFaults | None = None
     ) -> None:
         self.layout = load_layout(layout) if isinstance(layout, str) else layout
         self.world = world

@@ -10,12 +10,15 @@ from __future__ import annotations
 
 import asyncio
 import contextlib
+from pathlib import Path
 from typing import Any
 
 import yaml
 
 from drivers.clock import Clock, RealClock, VirtualClock
+from drivers.frames import SIMULATED_LAYOUT
 from drivers.imu import ImuSource
+from drivers.regmap import builtin_profiles
 from drivers.table import DEFAULT_TABLE_PROFILE
 from simulators.chamber_server import ChamberServer
 from simulators.espec_server import EspecServer
@@ -69,6 +72,7 @@ class SimLab:
         imu_faults: ImuFaults | None = None,
         chamber_protocol: str = "modbus",
         table_profile: str = DEFAULT_TABLE_PROFILE,
+        imu_layout: str = SIMULATED_LAYOUT,
     ) -> None:
         if chamber_protocol not in CHAMBER_MODELS:
             raise ValueError(f"chamber protocol {chamber_protocol!r}; simulated: {', '.join(CHAMBER_MODELS)}")
@@ -100,7 +104,11 @@ class SimLab:
             tick_s=_realtime_tick_s(clock, CONTROLLER_TICK_S),
         )
         self.table_profile = table_profile
-        self.imu = SerialImuServer(self.world, "fogcal_sim", faults=imu_faults)
+        self.imu = SerialImuServer(self.world, imu_layout, faults=imu_faults)
+        # A layout file is named by its absolute path: the station file is read from another directory.
+        self.imu_layout = (
+            imu_layout if imu_layout in builtin_profiles("imu") else str(Path(imu_layout).resolve())
+        )
         self.fixture = SimulatedFixture(self.world, clock)
         self.chamber_port = 0
         self.table_port = 0
@@ -163,7 +171,7 @@ class SimLab:
                     "serial_number": self.truth.imu.serial,
                     "rate_hz": self.truth.imu.rate_hz,
                     "transport": {"kind": "serial", "port": self.imu.slave_path, "baudrate": SERIAL_BAUDRATE},
-                    "frame_layout": "fogcal_sim",
+                    "frame_layout": self.imu_layout,
                     "cabled": False,
                 },
                 "chamber": {

@@ -20,6 +20,7 @@ from drivers.frames import (
     load_can_layout,
     load_layout,
 )
+from tests.orchestrator.campaigns import run_fogcal
 
 SIM = load_layout("fogcal_sim")
 MOSTATECH = load_layout("mostatech")
@@ -511,6 +512,22 @@ def test_bad_vendor_layouts_give_one_line_errors(
     message = str(info.value)
     assert "\n" not in message and message.startswith(str(path))
     assert where in message
+
+
+def test_a_bad_layout_given_to_a_dry_run_exits_2_before_anything_starts(tmp_path: Path) -> None:
+    text = (
+        (PROFILE_DIR / "mostatech.yaml").read_text().replace("offset: 4, type: i24", "offset: 3, type: i24")
+    )
+    path = write_layout(tmp_path, text)
+    out = tmp_path / "campaign"
+    done = run_fogcal("dry-run", "--procedure", "quick", "--imu-layout", path, "--out", out)
+    assert done.returncode == 2
+    assert (
+        done.stderr.strip()
+        .splitlines()[-1]
+        .endswith(f"{path}:26: fields[1].offset: bytes 3..5 overlap fields[0] (accel_x)")
+    )
+    assert not out.exists()
 
 
 def test_selecting_another_temperature_channel_reads_that_one() -> None:

@@ -78,6 +78,7 @@ def start_simulate(
     truth: Path | None = None,
     chamber: str | None = None,
     table_profile: str | None = None,
+    imu_layout: str | None = None,
 ) -> SimulateProcess:
     """Start ``fogcal simulate`` and wait for its station; write it to ``directory/station.yaml``."""
     directory.mkdir(parents=True, exist_ok=True)
@@ -87,6 +88,8 @@ def start_simulate(
         truth_args += ["--chamber", chamber]
     if table_profile is not None:
         truth_args += ["--table-profile", table_profile]
+    if imu_layout is not None:
+        truth_args += ["--imu-layout", imu_layout]
     with stderr_path.open("wb") as stderr:
         process = subprocess.Popen(
             fogcal("simulate", "--speed", f"{speed:g}", "--seed", str(seed), *truth_args),
