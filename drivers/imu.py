@@ -505,7 +505,6 @@ class CanAssembler:
         if len(ids) != len(layout.frame_ids) or len(set(ids)) != len(ids):
             raise ValueError(f"{layout.name}: needs {len(layout.frame_ids)} distinct CAN ids (got {ids})")
         self.layout = layout
-        self.frame_ids = ids
         self.extended_id = layout.extended_id if extended_id is None else extended_id
         self._id_position = {frame_id: i for i, frame_id in enumerate(ids)}
         self._held_positions = np.empty(0, np.int64)

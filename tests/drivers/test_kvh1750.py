@@ -61,6 +61,17 @@ def test_decodes_struct_built_frames() -> None:
     assert set(block.status.tolist()) == {0x77}
 
 
+@pytest.mark.parametrize("status", [0x76, 0x75, 0x73, 0x67, 0x57, 0x37, 0x00])
+def test_a_sample_with_a_sensor_marked_not_valid_is_rejected(status: int) -> None:
+    good = kvh_frame((0.0, 0.0, 1.0), (0.0, 0.0, 1.0), 0x77, 1, 20)
+    bad = kvh_frame((0.0, 0.0, 1.0), (0.0, 0.0, 1.0), status, 2, 20)
+    # Bit 3 and bit 7 are not validity bits.
+    spare = kvh_frame((0.0, 0.0, 1.0), (0.0, 0.0, 1.0), 0xFF, 3, 20)
+    decoder = BlockDecoder(KVH)
+    assert decoder.feed(good + bad + spare).sequence.tolist() == [1, 3]
+    assert (decoder.frames, decoder.rejected, decoder.invalid) == (2, 1, 1)
+
+
 def test_encoder_matches_the_struct_frames() -> None:
     from drivers.frames import encode_frames
 

@@ -12,6 +12,8 @@ endian: big
 header: "FE 81 FF 55"
 gyro_units: dps
 status_ok: 0x77
+# A sample with any gyro or accelerometer marked not valid is rejected (and counted as invalid).
+valid: {mask: 0x77, value: 0x77}
 sequence_bits: 7
 fields:
   - {meaning: gyro_x, offset: 4, type: f32}
