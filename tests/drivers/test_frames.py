@@ -353,6 +353,28 @@ def test_random_bytes_never_raise_and_never_yield_frames(data: bytes, headers: l
     assert decoder.rejected <= len(headers) + len(stream) // SIM.length
 
 
+@pytest.mark.parametrize("layout", [MOSTATECH, BEWIS], ids=lambda layout: layout.name)
+@settings(max_examples=60, deadline=None)
+@given(data=st.binary(max_size=2000), headers=st.lists(st.integers(0, 2000), max_size=10))
+def test_random_bytes_through_a_vendor_layout_never_raise(
+    layout: FrameLayout, data: bytes, headers: list[int]
+) -> None:
+    stream = bytearray(data)
+    for at in headers:
+        stream[at % (len(stream) + 1) : at % (len(stream) + 1)] = layout.header_bytes
+    decoder = BlockDecoder(layout)
+    block = decoder.feed(bytes(stream))
+    # A one-byte header and a CRC-8 (MostaTech) let about 1 in 256 look-alikes through: what a
+    # layout this weak cannot tell. Whatever comes out is well formed and within the counter's range.
+    assert len(block.sequence) == block.frames == decoder.frames
+    assert block.gyro_dps.shape == (block.frames, 3)
+    assert np.all((block.sequence >= 0) & (block.sequence < layout.counter_modulus))
+    assert decoder.invalid <= decoder.rejected
+    # Each rejection is a header look-alike at a distinct offset.
+    header = layout.header_bytes
+    assert decoder.rejected <= sum(1 for i in range(len(stream)) if stream.startswith(header, i))
+
+
 def write_layout(tmp_path: Path, text: str) -> Path:
     path = tmp_path / "layout.yaml"
     path.write_text(text)
