@@ -10,10 +10,20 @@ from __future__ import annotations
 from pathlib import Path
 from typing import Annotated, Any, Literal
 
-from pydantic import Field, ValidationInfo, field_validator, model_validator
+from pydantic import (
+    ConfigDict,
+    Discriminator,
+    Field,
+    PrivateAttr,
+    Tag,
+    ValidationInfo,
+    field_validator,
+    model_validator,
+)
 
-from drivers.config import FieldValueError, StrictModel, load_model
+from drivers.config import FieldValueError, PathKey, StrictModel, read_yaml, validate_data
 from drivers.espec import DEFAULT_TCP_PORT as ESPEC_TCP_PORT
+from drivers.plugins import Kind, installed, not_installed
 from drivers.regmap import PROFILES_DIR, builtin_profiles, profile_path
 from drivers.table import DEFAULT_TABLE_PROFILE
 
@@ -45,6 +55,43 @@ def _profile_reference(value: str, info: ValidationInfo, kind: str) -> str:
     if not path.is_file():
         raise ValueError(f"file not found: {path}")
     return str(path)
+
+
+# The drivers whose sections the models below describe in full; any other installed name is a plug-in's,
+# whose own keys its factory validates (drivers/plugins.py). All of them resolve through entry points.
+BUILTIN_DRIVERS: dict[Kind, tuple[str, ...]] = {
+    "chamber": ("modbus", "espec_p300"),
+    "table": ("modbus",),
+    "imu": ("frames",),
+    "operator": ("terminal", "command", "fixture"),
+}
+
+
+def _installed_driver(kind: Kind, name: str) -> str:
+    if name not in installed(kind):
+        raise ValueError(not_installed(kind, name))
+    return name
+
+
+def _driver_tag(kind: Kind, key: str, default: str | None) -> Any:
+    """The union member a section validates as: its built-in driver's model, or a plug-in's section."""
+
+    def tag(value: Any) -> str | None:
+        if isinstance(value, dict):
+            name = value.get(key, value.get("protocol", default) if kind == "chamber" else default)
+        else:
+            name = getattr(value, key, default)
+        if name is None:
+            return None
+        return name if name in BUILTIN_DRIVERS[kind] else "plugin"
+
+    return Discriminator(tag)
+
+
+class _PluginSection(StrictModel):
+    """A plug-in driver's section: fogcal reads its common keys; the driver's factory validates the rest."""
+
+    model_config = ConfigDict(extra="allow", frozen=True, validate_default=True)
 
 
 def _argv_reference(argv: list[str], placeholder: str, required: bool) -> list[str]:
@@ -90,15 +137,36 @@ class CanTransport(StrictModel):
         return self
 
 
-class Imu(StrictModel):
+class ImuSection(StrictModel):
+    """What fogcal reads of every IMU section, whatever its driver."""
+
+    driver: str = "frames"
     model: NonEmptyStr
     serial_number: NonEmptyStr
     rate_hz: PositiveFloat
-    transport: Annotated[SerialTransport | CanTransport, Field(discriminator="kind")]
-    frame_layout: str
     # True when the IMU's cable runs off the table without a slip ring: then the table's
     # unwrapped angle must be bounded (table.limits.max_total_angle_deg).
     cabled: bool
+
+    @field_validator("driver")
+    @classmethod
+    def _driver(cls, value: str) -> str:
+        return _installed_driver("imu", value)
+
+
+class PluginImu(ImuSection, _PluginSection):
+    @property
+    def frame_layout(self) -> str:
+        """What decodes the stream, for the recording's metadata: the plug-in driver."""
+        return f"driver:{self.driver}"
+
+
+class Imu(ImuSection):
+    """Binary frames described by a frame layout, on a serial port or a CAN bus."""
+
+    driver: Literal["frames"] = "frames"
+    transport: Annotated[SerialTransport | CanTransport, Field(discriminator="kind")]
+    frame_layout: str
 
     @field_validator("frame_layout")
     @classmethod
@@ -165,24 +233,59 @@ class SafeState(StrictModel):
         return self
 
 
-class Chamber(StrictModel):
+class ChamberSection(StrictModel):
+    """What fogcal reads of every chamber section, whatever its driver."""
+
+    driver: str = "modbus"
     model: NonEmptyStr
     serial_number: NonEmptyStr
-    # modbus: a register map (``profile``); espec_p300: the ESPEC P-300/SCP-220 ASCII protocol.
-    protocol: Literal["modbus", "espec_p300"] = "modbus"
-    transport: Annotated[TcpTransport | RtuTransport | EspecSerialTransport, Field(discriminator="kind")]
-    profile: str = "watlow_f4t"
-    timeout_s: PositiveFloat = 1.0
-    retries: Annotated[int, Field(ge=0, le=20)] = 3
     # docs/mcap-format.md: /chamber/state is polled at >= 0.1 Hz.
     poll_period_s: Annotated[float, Field(gt=0, le=10.0)] = 1.0
     limits: ChamberLimits
     safe_state: SafeState = SafeState()
 
+    @field_validator("driver")
+    @classmethod
+    def _driver(cls, value: str) -> str:
+        return _installed_driver("chamber", value)
+
+    @model_validator(mode="after")
+    def _safe_state_within_limits(self) -> ChamberSection:
+        setpoint_c = self.safe_state.setpoint_c
+        if setpoint_c is not None and not self.limits.min_c <= setpoint_c <= self.limits.max_c:
+            raise FieldValueError(
+                ("safe_state", "setpoint_c"),
+                f"must be within limits.min_c..max_c ({self.limits.min_c:g}..{self.limits.max_c:g}) "
+                f"(got {setpoint_c:g})",
+            )
+        return self
+
+
+class PluginChamber(ChamberSection, _PluginSection):
+    pass
+
+
+class Chamber(ChamberSection):
+    """The built-in drivers: ``modbus`` (a register map, ``profile``) and ``espec_p300`` (the ESPEC
+    P-300/SCP-220 ASCII protocol). ``protocol`` is the older name of ``driver``, and follows it."""
+
+    driver: Literal["modbus", "espec_p300"] = "modbus"
+    protocol: Literal["modbus", "espec_p300"] = "modbus"
+    transport: Annotated[TcpTransport | RtuTransport | EspecSerialTransport, Field(discriminator="kind")]
+    profile: str = "watlow_f4t"
+    timeout_s: PositiveFloat = 1.0
+    retries: Annotated[int, Field(ge=0, le=20)] = 3
+
     @model_validator(mode="before")
     @classmethod
     def _espec_tcp_port(cls, data: Any) -> Any:
-        """A P-300 behind a serial-to-TCP adaptor listens on the adaptor's port, 10001 unless set."""
+        """``driver`` and ``protocol`` agree; a P-300 behind a serial-to-TCP adaptor listens on the
+        adaptor's port, 10001 unless set."""
+        if isinstance(data, dict) and ("driver" in data or "protocol" in data):
+            name = data.get("driver", data.get("protocol"))
+            if data.get("protocol", name) != name:
+                raise FieldValueError(("protocol",), "is the older name of driver: give one of them")
+            data = {**data, "driver": name, "protocol": name}
         if isinstance(data, dict) and data.get("protocol") == "espec_p300":
             transport = data.get("transport")
             if isinstance(transport, dict) and transport.get("kind") == "tcp" and "port" not in transport:
@@ -206,17 +309,6 @@ class Chamber(StrictModel):
             raise FieldValueError(("profile",), "protocol espec_p300 has no register profile; leave it out")
         return self
 
-    @model_validator(mode="after")
-    def _safe_state_within_limits(self) -> Chamber:
-        setpoint_c = self.safe_state.setpoint_c
-        if setpoint_c is not None and not self.limits.min_c <= setpoint_c <= self.limits.max_c:
-            raise FieldValueError(
-                ("safe_state", "setpoint_c"),
-                f"must be within limits.min_c..max_c ({self.limits.min_c:g}..{self.limits.max_c:g}) "
-                f"(got {setpoint_c:g})",
-            )
-        return self
-
 
 class TableLimits(StrictModel):
     max_rate_dps: PositiveFloat
@@ -225,19 +317,37 @@ class TableLimits(StrictModel):
     max_total_angle_deg: PositiveFloat | None = None
 
 
-class Table(StrictModel):
+class TableSection(StrictModel):
+    """What fogcal reads of every table section, whatever its driver."""
+
+    driver: str = "modbus"
     model: NonEmptyStr
     serial_number: NonEmptyStr
+    # docs/mcap-format.md: /table/state is polled at >= 10 Hz while recording.
+    poll_period_s: Annotated[float, Field(gt=0, le=0.1)] = 0.1
+    limits: TableLimits
+
+    @field_validator("driver")
+    @classmethod
+    def _driver(cls, value: str) -> str:
+        return _installed_driver("table", value)
+
+
+class PluginTable(TableSection, _PluginSection):
+    pass
+
+
+class Table(TableSection):
+    """The built-in driver, ``modbus``: a Modbus table described by a profile."""
+
+    driver: Literal["modbus"] = "modbus"
     transport: Annotated[TcpTransport | RtuTransport, Field(discriminator="kind")]
     profile: str = DEFAULT_TABLE_PROFILE
     timeout_s: PositiveFloat = 1.0
     retries: Annotated[int, Field(ge=0, le=20)] = 3
-    # docs/mcap-format.md: /table/state is polled at >= 10 Hz while recording.
-    poll_period_s: Annotated[float, Field(gt=0, le=0.1)] = 0.1
     # The table's watchdog register is u16 milliseconds.
     watchdog_timeout_s: Annotated[float, Field(ge=0.01, le=65.535)] = 1.0
     heartbeat_period_s: PositiveFloat = 0.2
-    limits: TableLimits
 
     @field_validator("profile")
     @classmethod
@@ -262,6 +372,9 @@ class Fixture(StrictModel):
 
 
 class _OperatorBase(StrictModel):
+    """What fogcal reads of every operator section, whatever its kind."""
+
+    kind: str
     name: NonEmptyStr
     # Run on each prompt, no shell; every "{message}" in a token is replaced by the prompt text.
     notify: list[NonEmptyStr] | None = None
@@ -272,6 +385,15 @@ class _OperatorBase(StrictModel):
         if value is not None and not value:
             raise ValueError("must list the program and its arguments, or be left out")
         return value
+
+    @field_validator("kind")
+    @classmethod
+    def _kind(cls, value: str) -> str:
+        return _installed_driver("operator", value)
+
+
+class PluginOperator(_OperatorBase, _PluginSection):
+    pass
 
 
 class TerminalOperator(_OperatorBase):
@@ -327,11 +449,28 @@ class Station(StrictModel):
     height_m: Annotated[float, Field(ge=-500.0, le=9000.0)]
     # Measured local gravity; None: WGS-84 normal gravity from latitude and height.
     gravity_mps2: Annotated[float, Field(ge=9.7, le=9.9)] | None = None
-    imu: Imu
-    chamber: Chamber
-    table: Table
+    imu: Annotated[
+        Annotated[Imu, Tag("frames")] | Annotated[PluginImu, Tag("plugin")],
+        _driver_tag("imu", "driver", "frames"),
+    ]
+    chamber: Annotated[
+        Annotated[Chamber, Tag("modbus")]
+        | Annotated[Chamber, Tag("espec_p300")]
+        | Annotated[PluginChamber, Tag("plugin")],
+        _driver_tag("chamber", "driver", "modbus"),
+    ]
+    table: Annotated[
+        Annotated[Table, Tag("modbus")] | Annotated[PluginTable, Tag("plugin")],
+        _driver_tag("table", "driver", "modbus"),
+    ]
     fixture: Fixture | None = None
-    operator: Annotated[TerminalOperator | CommandOperator | FixtureOperator, Field(discriminator="kind")]
+    operator: Annotated[
+        Annotated[TerminalOperator, Tag("terminal")]
+        | Annotated[CommandOperator, Tag("command")]
+        | Annotated[FixtureOperator, Tag("fixture")]
+        | Annotated[PluginOperator, Tag("plugin")],
+        _driver_tag("operator", "kind", None),
+    ]
     uncertainty: Uncertainty = Uncertainty()
     # Campaign-clock seconds per real second: 1 for a lab. A station printed by ``fogcal simulate
     # --speed X`` says X, so that ``fogcal run`` keeps time with the simulated hardware.
@@ -346,9 +485,19 @@ class Station(StrictModel):
             )
         return self
 
+    # Where it was read from (file, the line of each key, its directory): a driver's factory reports
+    # a problem in its section at its line.
+    _source: tuple[str, dict[PathKey, int], Path | None] = PrivateAttr(default=("station", {}, None))
+
+    @property
+    def source(self) -> tuple[str, dict[PathKey, int], Path | None]:
+        return self._source
+
 
 def load_station(path: str | Path) -> Station:
     """Read and validate a station file; any problem is a one-line :class:`~drivers.config.ConfigError`."""
     path = Path(path)
-    context: dict[str, Any] = {"base_dir": path.parent}
-    return load_model(Station, path, context)
+    data, lines = read_yaml(path)
+    station = validate_data(Station, data, path, lines, {"base_dir": path.parent})
+    station._source = (str(path), lines, path.parent)
+    return station

@@ -125,7 +125,12 @@ class RateTable(Protocol):
 
     Commands return once the table has acknowledged them and its state shows them in effect (not once
     the motion is complete); they raise :class:`TableError` otherwise.
+
+    ``max_rate_dps`` and ``max_accel_dps2`` are the controller's own limits once connected (0: unknown).
     """
+
+    max_rate_dps: float
+    max_accel_dps2: float
 
     async def connect(self) -> None: ...
 

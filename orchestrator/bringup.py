@@ -27,7 +27,7 @@ from drivers.errors import DeviceError, Resumable, UsageError
 from drivers.imu import ImuBlock, ImuSource
 from drivers.modbus import ModbusError
 from drivers.station import Station, load_station
-from drivers.table import ModbusRateTable, TableError, TableFault, TableState, TableStatus
+from drivers.table import ModbusRateTable, RateTable, TableError, TableFault, TableState, TableStatus
 from orchestrator import eventloop
 from orchestrator.commands import build_chamber, build_imu, build_table
 from orchestrator.engine import AT_RATE_TIMEOUT_S, STOP_TIMEOUT_S, TURN_TIMEOUT_FACTOR
@@ -148,18 +148,25 @@ def _check_table_motion(station: Station, rate_dps: float, revs: float | None, a
             )
 
 
-def _table_session(station: Station) -> tuple[ModbusRateTable, RealClock]:
+def _table_session(station: Station) -> tuple[RateTable, RealClock]:
     clock = RealClock(speed=station.clock_speed)
-    table, _ = build_table(station.table, clock)
+    table, _ = build_table(station, clock)
     return table, clock
 
 
-async def _stop_at_rest(table: ModbusRateTable, accel_dps2: float | None) -> TableState:
+def _table_driver(table: RateTable, station: Station) -> str:
+    """A Modbus table by its profile, any other by its driver."""
+    if isinstance(table, ModbusRateTable):
+        return f"profile {table.map.regmap.name}"
+    return f"driver {station.table.driver}"
+
+
+async def _stop_at_rest(table: RateTable, accel_dps2: float | None) -> TableState:
     await table.stop(accel_dps2)
     return await table.wait_at_rest(STOP_TIMEOUT_S)
 
 
-async def _safe_table(table: ModbusRateTable, accel_dps2: float | None, show: Show) -> bool:
+async def _safe_table(table: RateTable, accel_dps2: float | None, show: Show) -> bool:
     """Stop and read back at rest; if the controlled stop fails, the driver's close tries once more."""
     try:
         state = await asyncio.wait_for(_stop_at_rest(table, accel_dps2), STOP_TIMEOUT_S + 10.0)
@@ -172,7 +179,7 @@ async def _safe_table(table: ModbusRateTable, accel_dps2: float | None, show: Sh
         await table.close()
 
 
-async def _close_table(table: ModbusRateTable) -> bool:
+async def _close_table(table: RateTable) -> bool:
     """The driver's close: a table found moving is stopped (best effort)."""
     await table.close()
     return True
@@ -188,7 +195,7 @@ def table_status(station_path: Path, show: Show) -> str:
         try:
             await table.connect()
             show(
-                f"table: {tb.model} (serial {tb.serial_number}), profile {table.map.regmap.name}, "
+                f"table: {tb.model} (serial {tb.serial_number}), {_table_driver(table, station)}, "
                 f"device limits: rate {table.max_rate_dps:g} °/s, acceleration {table.max_accel_dps2:g} °/s²"
             )
             state = await table.read_state()
@@ -293,12 +300,12 @@ def table_rate(
 def chamber_status(station_path: Path, show: Show) -> str:
     station = load_station(station_path)
     ch = station.chamber
-    chamber, _ = build_chamber(ch, RealClock(speed=station.clock_speed))
+    chamber, _ = build_chamber(station, RealClock(speed=station.clock_speed))
 
     async def body() -> str:
         try:
             await chamber.connect()
-            show(f"chamber: {ch.model} (serial {ch.serial_number}), protocol {ch.protocol}")
+            show(f"chamber: {ch.model} (serial {ch.serial_number}), driver {ch.driver}")
             state = await chamber.read_state()
         finally:
             await chamber.close()
@@ -322,7 +329,7 @@ def chamber_set(station_path: Path, setpoint_c: float, *, wait: bool, show: Show
             f"({ch.limits.min_c:g}..{ch.limits.max_c:g} °C)"
         )
     clock = RealClock(speed=station.clock_speed)
-    chamber, _ = build_chamber(ch, clock)
+    chamber, _ = build_chamber(station, clock)
     tolerance_c = SOAK.air_tolerance_c
     timeout_s = SOAK.timeout_h * 3600.0
     connected = False
@@ -430,7 +437,7 @@ def imu_stream(station_path: Path, seconds: float | None, show: Show) -> str:
         raise UsageError(f"--seconds {seconds:g}: must be a positive number of seconds")
     station = load_station(station_path)
     clock = RealClock(speed=station.clock_speed)
-    imu = build_imu(station.imu, clock)
+    imu = build_imu(station, clock)
     tally = _ImuTally()
     imu.add_listener(lambda block: tally.add(block))
     started = False
@@ -474,9 +481,9 @@ def probe_station(station_path: Path, show: Show) -> str:
     Every device is tried even after one fails; a failure is a DeviceError naming each one."""
     station = load_station(station_path)
     clock = RealClock(speed=station.clock_speed)
-    chamber, _ = build_chamber(station.chamber, clock)
-    table, _ = build_table(station.table, clock)
-    imu = build_imu(station.imu, clock)
+    chamber, _ = build_chamber(station, clock)
+    table, _ = build_table(station, clock)
+    imu = build_imu(station, clock)
     tally = _ImuTally()
     imu.add_listener(tally.add)
     ch, tb, im = station.chamber, station.table, station.imu
@@ -487,7 +494,7 @@ def probe_station(station_path: Path, show: Show) -> str:
             state = await chamber.read_state()
         finally:
             await chamber.close()
-        show(f"chamber: {ch.model} (serial {ch.serial_number}), {ch.protocol}: {describe_chamber(state)}")
+        show(f"chamber: {ch.model} (serial {ch.serial_number}), {ch.driver}: {describe_chamber(state)}")
 
     async def probe_table() -> None:
         try:
@@ -496,7 +503,7 @@ def probe_station(station_path: Path, show: Show) -> str:
         finally:
             await table.close()
         show(
-            f"table: {tb.model} (serial {tb.serial_number}), profile {table.map.regmap.name}: "
+            f"table: {tb.model} (serial {tb.serial_number}), {_table_driver(table, station)}: "
             f"{describe_table(state)}"
         )
 

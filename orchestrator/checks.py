@@ -1,18 +1,18 @@
 """``fogcal check``: validate a procedure (and a station) and show what the campaign would do.
 
-Everything a run checks at load, before any command is sent: both files (and the station's table
-profile), the station's limits against the whole procedure (rates, acceleration, chamber range and ramp,
-a cabled IMU's total angle), and the plan the engine would execute, with its expected lab time.
+Everything a run checks at load, before any command is sent: both files (and each device's section as
+its driver reads it, the table profile too), the station's limits against the whole procedure (rates,
+acceleration, chamber range and ramp, a cabled IMU's total angle), and the plan the engine would
+execute, with its expected lab time.
 """
 
 from __future__ import annotations
 
 from pathlib import Path
 
-from drivers.regmap import load_register_map
+from drivers.clock import RealClock
 from drivers.station import load_station
-from drivers.table import table_map
-from orchestrator.commands import load_procedure_text, read_text, resolve_procedure_path
+from orchestrator.commands import build_devices, load_procedure_text, read_text, resolve_procedure_path
 from procedures.measure.limits import check_against_station
 from procedures.measure.plan import angle_budgets, build_plan, estimated_duration_s
 
@@ -24,8 +24,9 @@ def check_files(procedure: str, station_path: Path | None) -> list[str]:
     proc = load_procedure_text(read_text(procedure_path), str(procedure_path))
     if station_path is not None:
         station = load_station(station_path)
-        # The table profile as the driver will read it: a bad one is refused here, not at connect.
-        table_map(load_register_map("table", station.table.profile))
+        # Each driver reads its section (and the table its profile) as a run would, without connecting:
+        # a bad one is refused here, not at connect.
+        build_devices(station, RealClock())
         check_against_station(proc, station)
         lines.append(f"station {station.name}: ok ({station_path})")
     plan = build_plan(proc)

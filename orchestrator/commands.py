@@ -13,12 +13,14 @@ import json
 import logging
 import signal
 import sys
-from collections.abc import Awaitable, Callable
+from collections.abc import Awaitable, Callable, Mapping
 from dataclasses import dataclass, field
 from datetime import UTC, datetime
 from importlib.metadata import PackageNotFoundError, version
 from pathlib import Path
+from typing import Any
 
+from drivers import plugins
 from drivers.chamber import Chamber, ModbusChamber
 from drivers.clock import NS_PER_S, Clock, RealClock
 from drivers.config import ConfigError, parse_yaml
@@ -27,6 +29,7 @@ from drivers.espec import EspecChamber, EspecLink
 from drivers.imu import LAB_READ_POLICY, CanImu, ImuSource, ReadPolicy, SerialImu
 from drivers.modbus import ModbusError, ModbusLink
 from drivers.operator import CommandOperator, FixtureOperator, Operator
+from drivers.plugins import DriverContext, Kind, LinkCounters
 from drivers.regmap import load_register_map
 from drivers.station import (
     CanTransport,
@@ -37,9 +40,12 @@ from drivers.station import (
     load_station,
 )
 from drivers.station import Chamber as ChamberConfig
+from drivers.station import CommandOperator as CommandOperatorConfig
+from drivers.station import FixtureOperator as FixtureOperatorConfig
 from drivers.station import Imu as ImuConfig
 from drivers.station import Table as TableConfig
-from drivers.table import ModbusRateTable, TableError
+from drivers.station import TerminalOperator as TerminalOperatorConfig
+from drivers.table import ModbusRateTable, RateTable, TableError
 from orchestrator import eventloop
 from orchestrator.campaign_dir import CampaignDir, write_atomic
 from orchestrator.engine import (
@@ -119,13 +125,13 @@ class DeviceSet:
     """The drivers of one station and how to close them."""
 
     devices: Devices
-    links: list[ModbusLink | EspecLink] = field(default_factory=list)
+    links: list[LinkCounters] = field(default_factory=list)
 
     def retries(self) -> int:
-        return sum(link.counters.retries for link in self.links)
+        return sum(link.retries for link in self.links)
 
     def reconnects(self) -> int:
-        return sum(link.counters.reconnects for link in self.links)
+        return sum(link.reconnects for link in self.links)
 
     async def connect(self) -> None:
         d = self.devices
@@ -198,33 +204,41 @@ def espec_link(
     )
 
 
-def build_chamber(ch: ChamberConfig, clock: Clock) -> tuple[Chamber, ModbusLink | EspecLink]:
-    """The chamber's driver for its station section, and the link to close."""
-    chamber_link: ModbusLink | EspecLink
-    if ch.protocol == "espec_p300":
-        chamber_link = espec_link("chamber", ch.transport, timeout_s=ch.timeout_s, retries=ch.retries)
-        return EspecChamber(chamber_link, clock), chamber_link
+def modbus_chamber(section: Mapping[str, Any], context: DriverContext) -> Chamber:
+    """``fogcal.chambers`` ``modbus``: a chamber behind a register-map profile."""
+    ch = context.validate(ChamberConfig, section)
     assert not isinstance(ch.transport, EspecSerialTransport)  # the station file refuses it
-    chamber_link = modbus_link("chamber", ch.transport, timeout_s=ch.timeout_s, retries=ch.retries)
-    return ModbusChamber(chamber_link, load_register_map("chamber", ch.profile), clock), chamber_link
+    link = modbus_link("chamber", ch.transport, timeout_s=ch.timeout_s, retries=ch.retries)
+    context.count_link(link.counters)
+    return ModbusChamber(link, load_register_map("chamber", ch.profile), context.clock)
 
 
-def build_table(tb: TableConfig, clock: Clock) -> tuple[ModbusRateTable, ModbusLink]:
-    """The rate table's driver for its station section, and its link."""
-    table_link = modbus_link("table", tb.transport, timeout_s=tb.timeout_s, retries=tb.retries)
-    table = ModbusRateTable(
-        table_link,
+def espec_chamber(section: Mapping[str, Any], context: DriverContext) -> Chamber:
+    """``fogcal.chambers`` ``espec_p300``: an ESPEC P-300/SCP-220 speaking its ASCII commands."""
+    ch = context.validate(ChamberConfig, section)
+    link = espec_link("chamber", ch.transport, timeout_s=ch.timeout_s, retries=ch.retries)
+    context.count_link(link.counters)
+    return EspecChamber(link, context.clock)
+
+
+def modbus_table(section: Mapping[str, Any], context: DriverContext) -> RateTable:
+    """``fogcal.tables`` ``modbus``: a Modbus table described by its profile."""
+    tb = context.validate(TableConfig, section)
+    link = modbus_link("table", tb.transport, timeout_s=tb.timeout_s, retries=tb.retries)
+    context.count_link(link.counters)
+    return ModbusRateTable(
+        link,
         load_register_map("table", tb.profile),
-        clock,
+        context.clock,
         heartbeat_period_s=tb.heartbeat_period_s,
         watchdog_timeout_s=tb.watchdog_timeout_s,
         poll_period_s=tb.poll_period_s,
     )
-    return table, table_link
 
 
-def build_imu(imu_cfg: ImuConfig, clock: Clock, *, read_policy: ReadPolicy = LAB_READ_POLICY) -> ImuSource:
-    """The IMU's source for its station section: serial or CAN."""
+def frames_imu(section: Mapping[str, Any], context: DriverContext) -> ImuSource:
+    """``fogcal.imus`` ``frames``: binary frames of a frame layout, on a serial port or a CAN bus."""
+    imu_cfg = context.validate(ImuConfig, section)
     if isinstance(imu_cfg.transport, CanTransport):
         return CanImu(
             {
@@ -234,17 +248,70 @@ def build_imu(imu_cfg: ImuConfig, clock: Clock, *, read_policy: ReadPolicy = LAB
             },
             imu_cfg.frame_layout,
             imu_cfg.rate_hz,
-            clock,
-            read_policy=read_policy,
+            context.clock,
+            read_policy=context.read_policy,
         )
     return SerialImu(
         imu_cfg.transport.port,
         imu_cfg.transport.baudrate,
         imu_cfg.frame_layout,
         imu_cfg.rate_hz,
-        clock,
-        read_policy=read_policy,
+        context.clock,
+        read_policy=context.read_policy,
     )
+
+
+def command_operator(section: Mapping[str, Any], context: DriverContext) -> Operator:
+    """``fogcal.operators`` ``command``: a program changes the pose."""
+    op = context.validate(CommandOperatorConfig, section)
+    return CommandOperator(op.argv, timeout_s=op.timeout_s)
+
+
+def fixture_operator(section: Mapping[str, Any], context: DriverContext) -> Operator:
+    """``fogcal.operators`` ``fixture``: a motorised fixture over TCP."""
+    op = context.validate(FixtureOperatorConfig, section)
+    return FixtureOperator(op.host, op.port, timeout_s=op.timeout_s)
+
+
+def terminal_operator(section: Mapping[str, Any], context: DriverContext) -> Operator:
+    """``fogcal.operators`` ``terminal``: a person at the terminal."""
+    op = context.validate(TerminalOperatorConfig, section)
+    return TerminalOperator(operator_name=op.name)
+
+
+def build_device(
+    station: Station, kind: Kind, clock: Clock, *, read_policy: ReadPolicy = LAB_READ_POLICY
+) -> tuple[Any, list[LinkCounters]]:
+    """The device of the station's ``kind`` section, from the factory its ``driver`` (the operator's
+    ``kind``) names, and the counters of the links it opened."""
+    section = getattr(station, kind)
+    name = section.kind if kind == "operator" else section.driver
+    file, lines, base_dir = station.source
+    # The station file was validated against the drivers installed: the name is one of them.
+    make = plugins.factory(kind, name)
+    context = DriverContext(clock, read_policy, file, lines, (kind,), base_dir)
+    return make(section.model_dump(), context), context.links
+
+
+def build_chamber(station: Station, clock: Clock) -> tuple[Chamber, list[LinkCounters]]:
+    """The chamber's driver, and its link's counters."""
+    chamber: Chamber
+    chamber, links = build_device(station, "chamber", clock)
+    return chamber, links
+
+
+def build_table(station: Station, clock: Clock) -> tuple[RateTable, list[LinkCounters]]:
+    """The rate table's driver, and its link's counters."""
+    table: RateTable
+    table, links = build_device(station, "table", clock)
+    return table, links
+
+
+def build_imu(station: Station, clock: Clock, *, read_policy: ReadPolicy = LAB_READ_POLICY) -> ImuSource:
+    """The IMU's source (``read_policy``: how it reads its stream, injected by the simulated lab)."""
+    imu: ImuSource
+    imu, _ = build_device(station, "imu", clock, read_policy=read_policy)
+    return imu
 
 
 def build_devices(
@@ -254,23 +321,14 @@ def build_devices(
     operator: Operator | None = None,
     read_policy: ReadPolicy = LAB_READ_POLICY,
 ) -> DeviceSet:
-    """The real drivers for ``station`` (used unchanged in a dry-run against the simulated lab, which
-    may inject the IMU's ``read_policy``)."""
-    chamber, chamber_link = build_chamber(station.chamber, clock)
-    table, table_link = build_table(station.table, clock)
-    imu = build_imu(station.imu, clock, read_policy=read_policy)
+    """The drivers for ``station``, each from the factory its driver names (used unchanged in a dry-run
+    against the simulated lab, which may inject the IMU's ``read_policy`` and the operator)."""
+    chamber, chamber_links = build_chamber(station, clock)
+    table, table_links = build_table(station, clock)
+    imu = build_imu(station, clock, read_policy=read_policy)
     if operator is None:
-        operator = build_operator(station)
-    return DeviceSet(Devices(chamber, table, imu, operator, clock), [chamber_link, table_link])
-
-
-def build_operator(station: Station) -> Operator:
-    op = station.operator
-    if op.kind == "command":
-        return CommandOperator(op.argv, timeout_s=op.timeout_s)
-    if op.kind == "fixture":
-        return FixtureOperator(op.host, op.port, timeout_s=op.timeout_s)
-    return TerminalOperator(operator_name=op.name)
+        operator, _ = build_device(station, "operator", clock)
+    return DeviceSet(Devices(chamber, table, imu, operator, clock), [*chamber_links, *table_links])
 
 
 # -- campaign directories ------------------------------------------------------------------------------

@@ -26,7 +26,9 @@ from drivers.config import validate_data
 from drivers.errors import UsageError
 from drivers.imu import LAB_READ_POLICY
 from drivers.operator import FixtureOperator, Operator, OperatorResponse, PoseRequest
+from drivers.station import Chamber as ChamberConfig
 from drivers.station import Station
+from drivers.station import Table as TableConfig
 from drivers.table import DEFAULT_TABLE_PROFILE, TableFault
 from orchestrator import eventloop
 from orchestrator.campaign_dir import CampaignDir, write_atomic
@@ -474,6 +476,9 @@ def resume_dry_run(campaign: Campaign, journal: Journal, *, faults: LabFaults | 
     start_ns = journal.last_time_ns() + NS_PER_S
     journal.log_event(start_ns, "resume", {"world_seed": world_seed})
     pose = _last_pose(campaign, journal)
+    chamber, table = campaign.station.chamber, campaign.station.table
+    # A dry-run's station is the simulated lab's, which has fogcal's own drivers.
+    assert isinstance(chamber, ChamberConfig) and isinstance(table, TableConfig)
 
     async def main() -> Outcome:
         clock = VirtualClock(start_ns, max_step_s=DRY_RUN_MAX_STEP_S)
@@ -484,8 +489,8 @@ def resume_dry_run(campaign: Campaign, journal: Journal, *, faults: LabFaults | 
             clock,
             faults,
             pose=pose,
-            chamber=campaign.station.chamber.protocol,
-            table_profile=campaign.station.table.profile,
+            chamber=chamber.protocol,
+            table_profile=table.profile,
         )
         await lab.start()
         try:

@@ -176,7 +176,7 @@ E = EXAMPLE_TEXT
             "  kind: robot",
             63,
             "operator.kind",
-            "must be one of 'terminal', 'command', 'fixture'",
+            "allowed: command, fixture, terminal (got 'robot')",
         ),
         (
             "  profile: watlow_f4t",
