@@ -1,4 +1,5 @@
-"""RateTable contract: the real driver over real Modbus TCP (127.0.0.1) against the simulated table.
+"""RateTable contract: the real driver over real Modbus TCP (127.0.0.1) against the simulated table;
+its part for any table (``contract_bench``) also on the example plug-in against its own simulator.
 
 Every test runs on both clocks: the virtual one (a dry-run's; time moves only in ``await
 clock.sleep(...)``, exactly) and a real one (a lab's), where a loaded host's scheduling allows the
@@ -12,6 +13,7 @@ import time
 from collections.abc import AsyncIterator
 from dataclasses import dataclass
 from pathlib import Path
+from typing import Any, ClassVar, Protocol
 
 import pytest
 from hypothesis import given
@@ -20,10 +22,12 @@ from hypothesis import strategies as st
 from drivers.clock import NS_PER_S, Clock, RealClock, VirtualClock
 from drivers.config import ConfigError
 from drivers.modbus import ModbusLink
+from drivers.plugins import DriverContext, factory, installed
 from drivers.regmap import load_register_map, parse_register_map
 from drivers.table import (
     DeviceClockMapper,
     ModbusRateTable,
+    RateTable,
     TableCommandRejected,
     TableControllerFrozen,
     TableError,
@@ -411,21 +415,19 @@ def coils_profile(directory: Path) -> str:
 VARIANTS = {"plain_counts": counts_profile, "plain_coils": coils_profile}
 
 
-@pytest.fixture(
-    params=[
-        ("tcp", "fogcal_table_v1"),
-        ("rtu", "fogcal_table_v1"),
-        ("tcp", "plain_modbus_table"),
-        ("rtu", "plain_modbus_table"),
-        ("tcp", "plain_counts"),
-        ("tcp", "plain_coils"),
-        ("rtu", "plain_coils"),
-    ],
-    ids=lambda p: f"{p[0]}-{p[1]}",
-)
-async def any_bench(request: pytest.FixtureRequest, tmp_path: Path) -> AsyncIterator[Bench]:
-    transport, name = request.param
-    profile = VARIANTS[name](tmp_path) if name in VARIANTS else name
+MODBUS_VARIANTS = [
+    ("tcp", "fogcal_table_v1"),
+    ("rtu", "fogcal_table_v1"),
+    ("tcp", "plain_modbus_table"),
+    ("rtu", "plain_modbus_table"),
+    ("tcp", "plain_counts"),
+    ("tcp", "plain_coils"),
+    ("rtu", "plain_coils"),
+]
+
+
+async def modbus_bench(transport: str, name: str, directory: Path) -> AsyncIterator[Bench]:
+    profile = VARIANTS[name](directory) if name in VARIANTS else name
     clock = VirtualClock(T0_NS)
     server = TableServer(World(default_truth(), 3, T0_NS), clock, max_rate_dps=300.0, profile=profile)
     if transport == "tcp":
@@ -443,40 +445,168 @@ async def any_bench(request: pytest.FixtureRequest, tmp_path: Path) -> AsyncIter
         await server.stop()
 
 
-def angle_tolerance_deg(bench: Bench) -> float:
-    """What the profile's angle register resolves: float64 total, float32 on the dial, or one count."""
-    caps = bench.table.map.capabilities
-    return {"total": 1e-9, "wrapped": 1e-4, "counts": 360.0 / COUNTS_PER_REV}[caps.angle]
+@pytest.fixture(params=MODBUS_VARIANTS, ids=lambda p: f"{p[0]}-{p[1]}")
+async def any_bench(request: pytest.FixtureRequest, tmp_path: Path) -> AsyncIterator[Bench]:
+    async for made in modbus_bench(*request.param, tmp_path):
+        yield made
 
 
-async def test_any_table_turns_at_rate_and_reports_the_total_angle(any_bench: Bench) -> None:
-    bench = any_bench
+# -- the contract of any RateTable, Modbus or a plug-in's ----------------------------------------------
+
+
+class FarEnd(Protocol):
+    """A contract bench's far end: what the table was told, and where it truly is."""
+
+    #: Measured rate over commanded rate (the simulated table's rate error).
+    rate_factor: float
+    #: What the table's angle reading resolves.
+    angle_tolerance_deg: float
+
+    def starts(self) -> int: ...
+
+    def last_command(self) -> str: ...
+
+    def truth(self, t_ns: int) -> tuple[float, bool]:
+        """The total angle and whether the table moves, at ``t_ns``."""
+        ...
+
+
+class ModbusFarEnd:
+    def __init__(self, bench: Bench) -> None:
+        self.server = bench.server
+        self.rate_factor = RATE_ERROR
+        caps = bench.table.map.capabilities
+        self.angle_tolerance_deg = {"total": 1e-9, "wrapped": 1e-4, "counts": 360.0 / COUNTS_PER_REV}[
+            caps.angle
+        ]
+
+    def starts(self) -> int:
+        return sum(1 for record in self.server.command_log if record.command == "START")
+
+    def last_command(self) -> str:
+        return self.server.command_log[-1].command
+
+    def truth(self, t_ns: int) -> tuple[float, bool]:
+        state = self.server.world.table_state(t_ns)
+        return state.angle_deg, state.moving
+
+
+class AerosmithFarEnd:
+    """The example plug-in's simulated controller (docs/examples/fogcal-ideal-aerosmith)."""
+
+    CANONICAL: ClassVar[dict[str, str]] = {"STO": "STOP", "JOG": "START", "P": "START"}
+
+    def __init__(self, simulator: Any) -> None:
+        self.simulator = simulator
+        self.rate_factor = 1.0
+        self.angle_tolerance_deg = 1e-6
+
+    def starts(self) -> int:
+        return sum(1 for mnemonic in self.simulator.command_log if self.CANONICAL.get(mnemonic) == "START")
+
+    def last_command(self) -> str:
+        mnemonic: str = self.simulator.command_log[-1]
+        return self.CANONICAL.get(mnemonic, mnemonic)
+
+    def truth(self, t_ns: int) -> tuple[float, bool]:
+        axis = self.simulator.state(t_ns)
+        return axis.angle_deg, axis.rate_dps != 0.0
+
+
+@dataclass
+class ContractBench:
+    clock: Clock
+    table: RateTable
+    far: FarEnd
+
+
+PLUGIN = "ideal_aerosmith"
+PLUGIN_MISSING = PLUGIN not in installed("table")
+NOT_INSTALLED = "the example plug-in is not installed: pip install -e docs/examples/fogcal-ideal-aerosmith"
+
+
+async def plugin_bench(clock: Clock) -> AsyncIterator[ContractBench]:
+    """The example plug-in, built through its entry point, against its own simulator on 127.0.0.1."""
+    from fogcal_ideal_aerosmith.simulator import AerosmithSimulator
+
+    simulator = AerosmithSimulator(clock, max_rate_dps=300.0)
+    section = {
+        "driver": PLUGIN,
+        "model": "Ideal Aerosmith 1291BR",
+        "serial_number": "sim",
+        "limits": {"max_rate_dps": 300.0, "max_accel_dps2": 1000.0},
+        "transport": {"host": "127.0.0.1", "port": await simulator.start()},
+        "max_rate_dps": 300.0,
+        "max_accel_dps2": 1000.0,
+    }
+    table: RateTable = factory("table", PLUGIN)(section, DriverContext(clock))
+    await table.connect()
+    try:
+        yield ContractBench(clock, table, AerosmithFarEnd(simulator))
+    finally:
+        await table.close()
+        await simulator.stop()
+
+
+@pytest.fixture(
+    params=[
+        *MODBUS_VARIANTS,
+        pytest.param(
+            ("tcp", PLUGIN),
+            marks=pytest.mark.skipif(
+                PLUGIN_MISSING,
+                reason=NOT_INSTALLED,
+            ),
+        ),
+    ],
+    ids=lambda p: f"{p[0]}-{p[1]}",
+)
+async def contract_bench(request: pytest.FixtureRequest, tmp_path: Path) -> AsyncIterator[ContractBench]:
+    transport, name = request.param
+    if name == PLUGIN:
+        async for made in plugin_bench(VirtualClock(T0_NS)):
+            yield made
+        return
+    async for bench in modbus_bench(transport, name, tmp_path):
+        yield ContractBench(bench.clock, bench.table, ModbusFarEnd(bench))
+
+
+async def read_states_at_10_hz_for(clock: Clock, table: RateTable, seconds: float) -> None:
+    end_ns = clock.now_ns() + round(seconds * NS_PER_S)
+    while clock.now_ns() < end_ns:
+        await table.read_state()
+        await clock.sleep(0.1)
+
+
+async def test_any_table_turns_at_rate_and_reports_the_total_angle(contract_bench: ContractBench) -> None:
+    bench = contract_bench
+    factor = bench.far.rate_factor
     await bench.table.enable()
     await bench.table.set_rate(-100.0, 200.0)
     await bench.clock.sleep(1.0)
     first = await bench.table.read_state()
     assert first.mode == "RATE" and first.moving and first.at_rate
-    assert first.rate_dps == pytest.approx(-100.0 * RATE_ERROR, rel=1e-6)
-    await read_at_10_hz_for(bench, 20.0)
+    assert first.rate_dps == pytest.approx(-100.0 * factor, rel=1e-6)
+    await read_states_at_10_hz_for(bench.clock, bench.table, 20.0)
     second = await bench.table.read_state()
     elapsed_s = (second.t_ns - first.t_ns) / NS_PER_S
     turned_deg = second.angle_deg - first.angle_deg
-    assert turned_deg / elapsed_s == pytest.approx(-100.0 * RATE_ERROR, rel=1e-6)
+    assert turned_deg / elapsed_s == pytest.approx(-100.0 * factor, rel=1e-6)
     assert second.angle_deg < -1900.0, "the angle is total, however the table reports it"
-    truth = bench.server.world.table_state(bench.clock.now_ns()).angle_deg
-    assert second.angle_deg == pytest.approx(truth, abs=2 * angle_tolerance_deg(bench))
+    truth_deg, _ = bench.far.truth(bench.clock.now_ns())
+    assert second.angle_deg == pytest.approx(truth_deg, abs=2 * bench.far.angle_tolerance_deg)
 
 
-async def test_any_table_times_readings_with_their_uncertainty(any_bench: Bench) -> None:
-    bench = any_bench
+async def test_any_table_times_readings_with_their_uncertainty(contract_bench: ContractBench) -> None:
+    bench = contract_bench
     await bench.clock.sleep(3.25)
     state = await bench.table.read_state()
     # Virtual time stands still during I/O: the midpoint is exact, and so is the latched time.
     assert state.t_ns == bench.clock.now_ns() and state.t_uncertainty_ns == 0
 
 
-async def test_any_table_stops_to_rest_and_closes_stopped(any_bench: Bench) -> None:
-    bench = any_bench
+async def test_any_table_stops_to_rest_and_closes_stopped(contract_bench: ContractBench) -> None:
+    bench = contract_bench
     await bench.table.enable()
     await bench.table.set_rate(50.0, 100.0)
     await bench.clock.sleep(2.0)
@@ -487,33 +617,54 @@ async def test_any_table_stops_to_rest_and_closes_stopped(any_bench: Bench) -> N
     await bench.table.set_rate(30.0, 60.0)
     await bench.clock.sleep(1.0)
     await bench.table.close()
-    assert bench.server.command_log[-1].command == "STOP"
+    assert bench.far.last_command() == "STOP"
     await bench.clock.sleep(5.0)
-    assert not bench.server.world.table_state(bench.clock.now_ns()).moving
+    assert not bench.far.truth(bench.clock.now_ns())[1]
 
 
-async def test_any_table_moves_to_an_angle(any_bench: Bench) -> None:
-    bench = any_bench
+async def test_any_table_moves_to_an_angle(contract_bench: ContractBench) -> None:
+    bench = contract_bench
+    tolerance_deg = bench.far.angle_tolerance_deg
     await bench.table.enable()
     await bench.table.move_to(90.5, 90.0, 180.0)
     assert (await bench.table.read_state()).mode == "POSITION"
     state = await bench.table.wait_at_rest(timeout_s=20.0)
-    assert state.in_position and state.angle_deg == pytest.approx(90.5, abs=angle_tolerance_deg(bench))
+    assert state.in_position and state.angle_deg == pytest.approx(90.5, abs=tolerance_deg)
     await bench.table.move_to(0.0, 90.0, 180.0)
     state = await bench.table.wait_at_rest(timeout_s=20.0)
-    assert state.in_position and state.angle_deg == pytest.approx(0.0, abs=angle_tolerance_deg(bench))
+    assert state.in_position and state.angle_deg == pytest.approx(0.0, abs=tolerance_deg)
 
 
-async def test_any_table_refuses_an_over_limit_rate_and_nothing_moves(any_bench: Bench) -> None:
-    bench = any_bench
+async def test_any_table_refuses_an_over_limit_rate_and_nothing_moves(contract_bench: ContractBench) -> None:
+    bench = contract_bench
     await bench.table.enable()
-    with pytest.raises(TableCommandRejected, match=r"exception 3 "):
+    with pytest.raises(TableCommandRejected):
         await bench.table.set_rate(301.0, 20.0)
-    with pytest.raises(TableCommandRejected, match="above the maximum 1000"):
-        await bench.table.set_rate(5000.0, 20.0)
     await bench.clock.sleep(2.0)
     state = await bench.table.read_state()
-    assert not state.moving and state.angle_deg == 0.0 and bench.starts() == 0
+    assert not state.moving and state.angle_deg == 0.0 and bench.far.starts() == 0
+
+
+async def test_any_modbus_table_refuses_a_set_point_beyond_its_profile(any_bench: Bench) -> None:
+    await any_bench.table.enable()
+    with pytest.raises(TableCommandRejected, match="above the maximum 1000"):
+        await any_bench.table.set_rate(5000.0, 20.0)
+    assert any_bench.starts() == 0
+
+
+@pytest.mark.skipif(PLUGIN_MISSING, reason=NOT_INSTALLED)
+async def test_the_plugin_table_times_a_real_reading_by_the_host_midpoint() -> None:
+    """The one real-clock case of the plug-in: a reading's time is within its request, uncertain by
+    half the round trip."""
+    clock = RealClock()
+    async for bench in plugin_bench(clock):
+        for _ in range(5):
+            before_ns = clock.now_ns()
+            state = await bench.table.read_state()
+            after_ns = clock.now_ns()
+            assert before_ns <= state.t_ns - state.t_uncertainty_ns + 1
+            assert state.t_ns + state.t_uncertainty_ns - 1 <= after_ns
+            assert state.t_uncertainty_ns > 0
 
 
 async def test_any_table_survives_a_lost_reply_without_a_second_start(any_bench: Bench) -> None:
