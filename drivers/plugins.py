@@ -84,8 +84,9 @@ class DriverContext:
 class DriverFactory(Protocol):
     """What an entry point of a ``fogcal.*`` group loads.
 
-    ``section``: the device's station section as a mapping (fogcal's common keys of docs/station.md,
-    such as ``model`` and ``limits``, and the driver's own); validate it with ``context.validate``.
+    ``section``: the device's station section as a mapping, the keys the file gives (fogcal's common
+    keys of docs/station.md, such as ``model`` and ``limits``, and the driver's own); validate it with
+    ``context.validate``.
     Returns the device, not yet connected: build it without I/O.
     """
 

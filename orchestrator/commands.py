@@ -290,7 +290,8 @@ def build_device(
     # The station file was validated against the drivers installed: the name is one of them.
     make = plugins.factory(kind, name)
     context = DriverContext(clock, read_policy, file, lines, (kind,), base_dir)
-    return make(section.model_dump(), context), context.links
+    # The keys as the file gives them: a driver's own checks may depend on which ones it gives.
+    return make(section.model_dump(exclude_unset=True), context), context.links
 
 
 def build_chamber(station: Station, clock: Clock) -> tuple[Chamber, list[LinkCounters]]:

@@ -138,3 +138,19 @@ class C:
     assert imports_of(source, "p.top", modules) == {"p.low", "p.typed", "p.hidden", "p.sub", "p.sub.leaf"}
     graph = {"p.top": imports_of(source, "p.top", modules), "p.hidden": {"p.top"}}
     assert find_cycle(graph) == ["p.hidden", "p.top", "p.hidden"]
+
+
+def test_the_example_plugin_depends_on_drivers_only() -> None:
+    """A plug-in package builds on fogcal's device interfaces, never on its engine or simulators."""
+    example = ROOT / "docs" / "examples" / "fogcal-ideal-aerosmith" / "fogcal_ideal_aerosmith"
+    ours: set[str] = set()
+    for path in sorted(example.glob("*.py")):
+        for node in ast.walk(ast.parse(path.read_text(encoding="utf-8"))):
+            if isinstance(node, ast.Import):
+                names = [alias.name for alias in node.names]
+            elif isinstance(node, ast.ImportFrom) and node.level == 0 and node.module:
+                names = [node.module]
+            else:
+                continue
+            ours.update(name.split(".")[0] for name in names if name.split(".")[0] in PACKAGES)
+    assert ours == {"drivers"}

@@ -286,6 +286,21 @@ def test_espec_p300_chamber_over_tcp_or_its_serial_port(tmp_path: Path) -> None:
     assert _load(tmp_path, MINIMAL).chamber.protocol == "modbus"
 
 
+def test_chamber_driver_is_protocol_s_newer_name(tmp_path: Path) -> None:
+    by_driver = P300_TCP.replace("protocol:", "driver:")
+    chamber = _load(tmp_path, MINIMAL.replace(MODBUS_CHAMBER_TRANSPORT, by_driver)).chamber
+    assert chamber == _load(tmp_path, MINIMAL.replace(MODBUS_CHAMBER_TRANSPORT, P300_TCP)).chamber
+    assert (chamber.driver, chamber.protocol) == ("espec_p300", "espec_p300")
+    both = "  driver: modbus\n" + P300_TCP
+    _fails(
+        tmp_path,
+        MINIMAL.replace(MODBUS_CHAMBER_TRANSPORT, both),
+        15,
+        "chamber.protocol",
+        "older name of driver",
+    )
+
+
 def test_a_chamber_transport_must_fit_its_protocol(tmp_path: Path) -> None:
     rtu = P300_TCP.replace("{kind: tcp, host: 192.168.10.30}", "{kind: rtu, port: /dev/ttyUSB1}")
     _fails(
