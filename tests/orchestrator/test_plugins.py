@@ -121,3 +121,26 @@ async def test_a_plugin_table_from_the_station_drives_its_simulator(tmp_path: Pa
     # The refused JOG is not obeyed; close() stops the turning table.
     assert simulator.command_log == ["ACL", "SRV", "ACL", "JOG", "STO"]
     assert simulator.state(clock.now_ns() + 5 * NS_PER_S).rate_dps == 0.0
+
+
+@needs_plugin
+async def test_a_plugin_command_whose_reply_is_lost_is_sent_again_on_a_new_connection(tmp_path: Path) -> None:
+    from fogcal_ideal_aerosmith.simulator import AerosmithSimulator
+
+    clock = VirtualClock(T0_NS)
+    simulator = AerosmithSimulator(clock)
+    station = with_table(tmp_path, PLUGIN_TABLE.replace("PORT", str(await simulator.start())))
+    table, links = build_table(load_station(station), clock)
+    try:
+        await table.connect()
+        await table.enable()
+        simulator.lost_replies = 1
+        await table.set_rate(10.0, 20.0)
+        # A rate set twice is set once: the table turns at it.
+        assert simulator.command_log[-3:] == ["ACL", "ACL", "JOG"]
+        assert (links[0].retries, links[0].reconnects) == (1, 1)
+        await clock.sleep(1.0)
+        assert (await table.read_state()).at_rate
+    finally:
+        await table.close()
+        await simulator.stop()

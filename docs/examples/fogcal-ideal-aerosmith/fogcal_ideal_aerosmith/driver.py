@@ -81,6 +81,7 @@ class AerosmithTable:
         self._reader: asyncio.StreamReader | None = None
         self._writer: asyncio.StreamWriter | None = None
         self._lock = asyncio.Lock()
+        self._connected = False
         self._servo_on = False
         self._mode = "IDLE"
         self._rate_setpoint_dps = 0.0
@@ -144,13 +145,14 @@ class AerosmithTable:
 
     async def connect(self) -> None:
         state = await self.read_state()
+        self._connected = True
         # Found turning, it was started by someone: treat it as in rate mode, so close() stops it.
         if state.moving:
             self._mode = "RATE"
 
     async def close(self) -> None:
         try:
-            if self._writer is not None:
+            if self._connected:
                 state = await self.read_state()
                 if state.moving or self._mode != "IDLE":
                     await self.stop()
@@ -160,6 +162,7 @@ class AerosmithTable:
         except TableError as exc:
             log.warning("rate table: while closing: %s", exc)
         finally:
+            self._connected = False
             await self._drop()
 
     async def read_state(self) -> TableState:

@@ -65,6 +65,8 @@ class AerosmithSimulator:
     position_rate_dps: float = 30.0
     servo_on: bool = False
     command_log: list[str] = field(default_factory=list)
+    # The next this many commands are obeyed, but the connection closes before their reply.
+    lost_replies: int = 0
 
     def __post_init__(self) -> None:
         self.axis = Axis(self.clock.now_ns())
@@ -100,6 +102,9 @@ class AerosmithSimulator:
         try:
             while line := await reader.readuntil(dialect.TERMINATOR):
                 reply = self.answer(line[: -len(dialect.TERMINATOR)].decode(dialect.ENCODING).strip())
+                if self.lost_replies > 0:
+                    self.lost_replies -= 1
+                    break
                 writer.write(reply.encode(dialect.ENCODING) + dialect.TERMINATOR)
                 await writer.drain()
         except (asyncio.IncompleteReadError, ConnectionError, UnicodeDecodeError):
