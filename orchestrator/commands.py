@@ -502,9 +502,11 @@ def prepare_new_campaign(
 def run_campaign(*, station_path: Path, procedure: str, out_dir: Path) -> Outcome:
     procedure_path = resolve_procedure_path(procedure)
     campaign = prepare_new_campaign(out_dir, procedure_path, read_text(station_path), station_path)
+    clock = RealClock(speed=campaign.station.clock_speed)
+    # Each driver reads its section here (no I/O): a bad one is refused before the campaign is written.
+    device_set = build_devices(campaign.station, clock)
     write_campaign_inputs(campaign)
     setup_logging(out_dir)
-    clock = RealClock(speed=campaign.station.clock_speed)
     journal = Journal.create(
         out_dir,
         {
@@ -518,7 +520,7 @@ def run_campaign(*, station_path: Path, procedure: str, out_dir: Path) -> Outcom
     )
 
     async def main() -> Outcome:
-        return await run_engine(campaign, journal, build_devices(campaign.station, clock))
+        return await run_engine(campaign, journal, device_set)
 
     try:
         return eventloop.run(main())

@@ -12,6 +12,7 @@ from drivers.imu import SerialImu
 from drivers.plugins import installed
 from drivers.station import load_station
 from drivers.table import Capabilities, ModbusRateTable, TableCommandRejected
+from orchestrator.campaign_dir import CampaignDir
 from orchestrator.cli import main
 from orchestrator.commands import build_devices, build_table
 from orchestrator.terminal_operator import TerminalOperator
@@ -87,7 +88,7 @@ def test_an_unknown_operator_kind_is_refused_with_the_kinds_installed(
 
 
 @needs_plugin
-def test_a_plugin_s_own_keys_are_checked_by_its_factory_at_their_line(
+def test_a_plugin_s_own_keys_are_refused_at_their_line_before_a_run_starts(
     tmp_path: Path, capsys: pytest.CaptureFixture[str]
 ) -> None:
     misspelt = PLUGIN_TABLE.replace("PORT", "10001").replace("  max_accel", "  timeout: 2\n  max_accel")
@@ -95,6 +96,10 @@ def test_a_plugin_s_own_keys_are_checked_by_its_factory_at_their_line(
     assert main(["check", "--procedure", "quick", "--station", str(station)]) == 2
     line = station.read_text().splitlines().index("  timeout: 2") + 1
     assert f"{station}:{line}: table.timeout: unknown key" in capsys.readouterr().err
+    out = tmp_path / "campaign"
+    assert main(["run", "--station", str(station), "--procedure", "quick", "--out", str(out)]) == 2
+    assert f"{station}:{line}: table.timeout: unknown key" in capsys.readouterr().err
+    assert not CampaignDir(out).is_campaign(), "refused before the campaign was written"
 
 
 @needs_plugin
