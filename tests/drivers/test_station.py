@@ -177,7 +177,7 @@ E = EXAMPLE_TEXT
             "  kind: robot",
             63,
             "operator.kind",
-            "must be one of 'terminal', 'command', 'fixture'",
+            "allowed: command, fixture, terminal (got 'robot')",
         ),
         (
             "  profile: watlow_f4t",
@@ -294,6 +294,21 @@ def test_espec_p300_chamber_over_tcp_or_its_serial_port(tmp_path: Path) -> None:
         kind="serial", port="/dev/ttyUSB1", baudrate=9600, address=1
     )
     assert _load(tmp_path, MINIMAL).chamber.protocol == "modbus"
+
+
+def test_chamber_driver_is_protocol_s_newer_name(tmp_path: Path) -> None:
+    by_driver = P300_TCP.replace("protocol:", "driver:")
+    chamber = _load(tmp_path, MINIMAL.replace(MODBUS_CHAMBER_TRANSPORT, by_driver)).chamber
+    assert chamber == _load(tmp_path, MINIMAL.replace(MODBUS_CHAMBER_TRANSPORT, P300_TCP)).chamber
+    assert (chamber.driver, chamber.protocol) == ("espec_p300", "espec_p300")
+    both = "  driver: modbus\n" + P300_TCP
+    _fails(
+        tmp_path,
+        MINIMAL.replace(MODBUS_CHAMBER_TRANSPORT, both),
+        15,
+        "chamber.protocol",
+        "older name of driver",
+    )
 
 
 def test_a_chamber_transport_must_fit_its_protocol(tmp_path: Path) -> None:
