@@ -59,6 +59,7 @@ def fit_options(procedure: Procedure | None) -> FitOptions:
             method=f.segment_mean,
             settle_revolutions=procedure.settle.revolutions,
             settle_min_s=procedure.settle.min_s,
+            static_settle_s=procedure.static_hold.settle_s,
         ),
     )
 

@@ -29,7 +29,7 @@ pytestmark = pytest.mark.slow
 # sha256 blanked: a renovation must leave every other byte as it was.
 CALIBRATION_DIGEST = {
     "quick": "d5f0236bbea43897f2d40a7ffb9c7f032162bc7ab974574d849c24c3bb6fbb33",
-    "full_temperature_tripartite": "7da3da3acd8ed55531ce8e5ad716afa698ccba1902f0e5fc0ce4eec33d45fd5f",
+    "full_temperature_tripartite": "a8dcfe3746ca1489b144ecf9b1bc27bc1c513e042f01942501434fba45e52196",
 }
 
 
