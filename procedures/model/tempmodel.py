@@ -9,7 +9,8 @@ Per coefficient family and element, over the temperatures of the (non-validation
   freedom for leave-one-out (degree <= nodes - 2);
 - ``constant``: the 1/σ²-weighted mean (the usual choice for misalignments).
 
-Each has its leave-one-point-out RMS error. Points measured at the same set point (a closing repeat
+Each has its leave-one-point-out RMS error, a left-out end node predicted under the extrapolation
+policy (clamped for every method under ``clamp``). Points measured at the same set point (a closing repeat
 of 20 °C) are merged into one node, since two nodes a few hundredths of a degree apart would turn
 their noise into a steep PLI segment. With the ``clamp`` policy every method is evaluated at the
 temperature clamped to the node range; with ``linear`` PLI extends its end segments and polynomials
@@ -271,14 +272,19 @@ def _loo_pli(temps: FloatArray, values: FloatArray, extrapolation: str) -> float
     return float(np.sqrt(np.mean(np.square(errors))))
 
 
-def _loo_poly(x: FloatArray, values: FloatArray, degree: int) -> float:
+def _loo_poly(x: FloatArray, values: FloatArray, degree: int, extrapolation: str) -> float:
+    """Like PLI's, a left-out end node is predicted by the policy compensation would apply to a model
+    of the other nodes: under ``clamp``, at the nearest of them (x is monotonic in T)."""
     errors = []
     for k in range(x.size):
         keep_x, keep_v = np.delete(x, k), np.delete(values, k)
         coefficients = np.asarray(
             np.linalg.lstsq(_vandermonde(keep_x, degree), keep_v, rcond=None)[0], dtype=np.float64
         )
-        errors.append(_horner(coefficients[:, None], x[k : k + 1])[0, 0] - values[k])
+        at = x[k : k + 1]
+        if extrapolation == "clamp":
+            at = np.clip(at, keep_x.min(), keep_x.max())
+        errors.append(_horner(coefficients[:, None], at)[0, 0] - values[k])
     return float(np.sqrt(np.mean(np.square(errors))))
 
 
@@ -335,7 +341,7 @@ def fit_family(
                 coefficients = np.linalg.lstsq(_vandermonde(x_e, d), v_e, rcond=None)[0]
                 cast(FloatArray, polynomials[f"poly{d}"])[:, e] = coefficients
             if t_e.size >= d + 2:
-                cast(FloatArray, loo[f"poly{d}"])[e] = _loo_poly(x_e, v_e, d)
+                cast(FloatArray, loo[f"poly{d}"])[e] = _loo_poly(x_e, v_e, d, extrapolation)
     if choice == "auto":
         method = min(AUTO_CANDIDATES, key=lambda m: _family_score(loo[m]))
     elif choice in POLY_METHODS and polynomials[choice] is None:

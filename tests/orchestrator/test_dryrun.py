@@ -28,8 +28,8 @@ pytestmark = pytest.mark.slow
 # bias instability became flicker noise (issue 13), with the software version and the procedure file's
 # sha256 blanked: a renovation must leave every other byte as it was.
 CALIBRATION_DIGEST = {
-    "quick": "d5f0236bbea43897f2d40a7ffb9c7f032162bc7ab974574d849c24c3bb6fbb33",
-    "full_temperature_tripartite": "a8dcfe3746ca1489b144ecf9b1bc27bc1c513e042f01942501434fba45e52196",
+    "quick": "7675d841f5dfd4a841fdb3e4fdbd83663bb71fc56676ab506bffa1ac88567479",
+    "full_temperature_tripartite": "d6fa2a1a6628ab9a2f7961b5ca608a799caed08d36e42dd3f7dcb91cf600df39",
 }
 
 

@@ -60,11 +60,23 @@ def test_cubic_truth_cubic_leave_one_out_beats_pli() -> None:
         x = t - 15.0
         return 0.5 + 0.01 * x - 4e-4 * x**2 + 2e-5 * x**3
 
-    model = _fit_scalar(cubic(NODES_C), choice="auto")
+    model = _fit_scalar(cubic(NODES_C), choice="auto", extrapolation="linear")
     assert model.loo_rms["poly3"][0] < 1e-9 < model.loo_rms["pli"][0]
     assert model.method == "poly3"
     grid = np.linspace(-10, 40, 101)
     assert np.allclose(model.evaluate_flat(grid, "poly3")[:, 0], cubic(grid), atol=1e-12)
+
+
+def test_under_clamp_polynomial_leave_one_out_clamps_the_left_out_end_nodes() -> None:
+    # A straight line: poly1 through any four nodes is the line itself, so only the policy at the ends
+    # separates it from PLI. Clamped, both predict a left-out end node by its neighbour's value.
+    values = 0.5 * NODES_C
+    clamp = _fit_scalar(values, extrapolation="clamp")
+    linear = _fit_scalar(values, extrapolation="linear")
+    ends = np.sqrt((7.5**2 + 5.0**2) / 5)
+    assert clamp.loo_rms["pli"][0] == pytest.approx(ends)
+    assert clamp.loo_rms["poly1"][0] == pytest.approx(ends)
+    assert linear.loo_rms["poly1"][0] < 1e-12 and linear.loo_rms["pli"][0] < 1e-12
 
 
 def test_kinked_truth_pli_beats_the_linear_fit() -> None:
