@@ -1,5 +1,6 @@
 # A short campaign for tests and demos: every coefficient stays observable (three rate poses and -Z,
-# two rate magnitudes so asymmetry separates from bias, ABBA), but with three points and short floors.
+# two rate magnitudes so nonlinearity separates from scale factor, ABBA), but with three points and
+# short floors.
 # Its soak criteria are the default slope on shorter windows: the IMU's own thermal lag (tens of
 # minutes), not these floors, sets their length, so the temperature inside a point stays steady.
 name: quick

@@ -6,7 +6,8 @@ within-window white noise plus the bias-instability drift between windows (``pro
 - gyro, per channel i over the rate segments:
   ``ḡ_i = D_i + K_i w_i + Σ_j P_ij w_j (+ α_i |u_i| + β_i u_i|u_i|/100)``, ``w`` the body input
   (measured table rate plus the vertical Earth rate), ``P = K·E``,
-  ``α = K·asym/2`` and ``β = K·nonlin`` when the channel saw at least two rate magnitudes on its axis;
+  ``α = K·asym/2`` when the channel saw rates of both signs on its axis, ``β = K·nonlin`` when it saw at
+  least two rate magnitudes there;
 - accelerometers over the static holds: ``ā = A0 + g·S·n + g·tilt(θ)``, ``S = Ka·(I + M)``, ``n`` the up
   direction in body axes and two nuisance parameters for the table-axis tilt seen at table angle θ;
 - lever arm over the rotating segments: their accelerometer means minus the static model of the same pose
@@ -321,24 +322,29 @@ def _fit_gyro(rate_means: Sequence[SegmentMean], station: StationInfo, options: 
         * (options.gyro_bias_instability_dph / _DPH_PER_DPS) ** 2
     )
 
-    nonlinear = []
+    # Rates of both signs on an axis give K₊ and K₋, the bias coming from the poses where the axis sees
+    # no rate: asymmetry needs one magnitude. Only a second magnitude separates the nonlinearity from K.
+    asymmetric, nonlinear = [], []
     for axis in range(3):
         on_axis = np.abs(inputs[:, axis]) > 0.5 * np.linalg.norm(inputs, axis=1)
-        count = _magnitude_count(np.abs(inputs[on_axis, axis]), options.rate_magnitude_tolerance_rel)
-        nonlinear.append(count >= 2)
+        seen = inputs[on_axis, axis]
+        asymmetric.append(bool(np.any(seen > 0) and np.any(seen < 0)))
+        nonlinear.append(_magnitude_count(np.abs(seen), options.rate_magnitude_tolerance_rel) >= 2)
 
     misalignment = np.zeros((3, 3))
     solutions: list[_Solution] = []
     # The asymmetry and nonlinearity regressors act on u = (I + E)·w, which needs E: a second pass with
     # the first pass's E converges (E ~ 1e-3, the terms it moves are second order).
-    for _ in range(2 if any(nonlinear) else 1):
+    for _ in range(2 if any(asymmetric) or any(nonlinear) else 1):
         solutions = []
         u = inputs @ (np.eye(3) + misalignment).T
         for axis in range(3):
             columns = [np.ones(n), inputs[:, 0], inputs[:, 1], inputs[:, 2]]
+            on = u[:, axis]
+            if asymmetric[axis]:
+                columns.append(np.abs(on))
             if nonlinear[axis]:
-                on = u[:, axis]
-                columns += [np.abs(on), on * np.abs(on) / 100.0]
+                columns.append(on * np.abs(on) / 100.0)
             design = np.column_stack(columns)
             solutions.append(_solve_gls(design, observed[:, axis], np.diag(white[:, axis]) + drift))
         for i in range(3):
@@ -366,9 +372,12 @@ def _fit_gyro(rate_means: Sequence[SegmentMean], station: StationInfo, options: 
         for j in range(3):
             if j != i:
                 mis_value[i, j], mis_sigma[i, j] = _ratio(1 + j, k_index, x, cov, _URAD_PER_RAD)
+        extra = 4  # the first column after D and the three inputs
+        if asymmetric[i]:
+            value["asym"][i], sigma["asym"][i] = _ratio(extra, k_index, x, cov, 2.0 * _PPM)
+            extra += 1
         if nonlinear[i]:
-            value["asym"][i], sigma["asym"][i] = _ratio(4, k_index, x, cov, 2.0 * _PPM)
-            value["nonlin"][i], sigma["nonlin"][i] = _ratio(5, k_index, x, cov, _PPM)
+            value["nonlin"][i], sigma["nonlin"][i] = _ratio(extra, k_index, x, cov, _PPM)
     return _GyroFit(
         GyroCoefficients(value["bias"], value["sf"], mis_value, value["asym"], value["nonlin"]),
         GyroCoefficients(sigma["bias"], sigma["sf"], mis_sigma, sigma["asym"], sigma["nonlin"]),

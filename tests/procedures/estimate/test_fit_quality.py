@@ -39,10 +39,12 @@ def test_without_minus_z_every_accelerometer_parameter_is_named_and_none_is_fill
         point["accel"]["misalignment_urad"][i][j] is None for i in range(3) for j in range(3) if i != j
     )
     assert point["sigma"]["accel"]["bias_ug"] == [None, None, None]
-    # The gyros need no −Z; a single rate magnitude leaves asymmetry and nonlinearity undetermined.
-    assert all(v is not None for v in point["gyro"]["bias_dph"] + point["gyro"]["scale_factor_ppm"])
-    assert point["gyro"]["asymmetry_ppm"] is None and point["gyro"]["nonlinearity_ppm"] is None
-    assert "gyro.asymmetry_ppm[0]" in point["unobservable"]
+    # The gyros need no −Z; a single rate magnitude (± rates) leaves only the nonlinearity undetermined.
+    gyro = point["gyro"]
+    assert all(v is not None for v in gyro["bias_dph"] + gyro["scale_factor_ppm"] + gyro["asymmetry_ppm"])
+    assert gyro["nonlinearity_ppm"] is None
+    gyro_named = [name for name in point["unobservable"] if name.startswith("gyro.")]
+    assert gyro_named == [f"gyro.nonlinearity_ppm[{i}]" for i in range(3)]
     assert point["quality"]["checks"]["observability"] == {"value": 12.0, "limit": 0.0, "pass": False}
     assert point["quality"]["pass"] is False
     json.dumps(point, allow_nan=False)  # strict JSON

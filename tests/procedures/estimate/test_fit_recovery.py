@@ -92,6 +92,28 @@ def test_without_noise_at_constant_temperature_the_fit_is_exact(method: MeanMeth
     assert fit.result.passed
 
 
+def test_one_rate_magnitude_keeps_the_asymmetry_and_folds_the_nonlinearity_into_k() -> None:
+    rate_dps = 50.0
+    plan = ScenarioPlan(
+        setpoints_c=(20.0,), rates_dps=(rate_dps,), soak_s=60.0, restabilise_s=1.0, static_hold_s=20.0
+    )
+    fit = fit_seed(parse_truth(NOISE_FREE_TRUTH, name="noise_free"), 1, plan, FitOptions())
+    point = fit.result.to_json()
+    assert point["gyro"]["nonlinearity_ppm"] is None
+    assert [n for n in point["unobservable"] if n.startswith("gyro.")] == [
+        f"gyro.nonlinearity_ppm[{i}]" for i in range(3)
+    ]
+    true = fit.truth["gyro"]
+    nonlin = np.array(true["nonlinearity_ppm"])
+    # K(1 + nonlin·Ω/100) at the one rate; the asymmetry shrinks by that factor (~0.01 ppm here).
+    folded_sf = (1.0 + np.array(true["scale_factor_ppm"]) * 1e-6) * (1.0 + nonlin * 1e-6 * rate_dps / 100.0)
+    assert np.abs(np.array(point["gyro"]["scale_factor_ppm"]) - (folded_sf - 1.0) * 1e6).max() < 0.1
+    assert np.abs(np.array(point["gyro"]["asymmetry_ppm"]) - np.array(true["asymmetry_ppm"])).max() < 0.1
+    # Left out, the asymmetry would move each bias by K·asym·Ω/2 (9 °/h for 100 ppm).
+    assert np.abs(np.array(point["gyro"]["bias_dph"]) - np.array(true["bias_dph"])).max() < 0.01
+    assert fit.result.passed
+
+
 def test_sigma_is_honest_over_seeds(honest_fits: list[SeedFit]) -> None:
     assert len(honest_fits) >= 20
     per_family: dict[str, list[np.ndarray]] = {}
