@@ -22,8 +22,5 @@ SENSOR_KEYS: dict[str, tuple[str, ...]] = {
     sensor: tuple(f.split(".")[1] for f in POINT_FAMILIES if f.split(".")[0] == sensor)
     for sensor in ("gyro", "accel")
 }
-# Compensation applies the linear error model only: asymmetry and nonlinearity are reported per point,
-# and have no temperature model.
-MODELLED_FAMILIES: tuple[str, ...] = tuple(
-    f for f in POINT_FAMILIES if f not in ("gyro.asymmetry_ppm", "gyro.nonlinearity_ppm")
-)
+# Every family has a temperature model and is compensated, the gyro's asymmetry and nonlinearity too.
+MODELLED_FAMILIES: tuple[str, ...] = POINT_FAMILIES

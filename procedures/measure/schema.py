@@ -7,7 +7,7 @@ station's hardware.
 
 from __future__ import annotations
 
-from collections.abc import Iterable, Mapping, Sequence
+from collections.abc import Mapping, Sequence
 from pathlib import Path
 from typing import Annotated, Any, Literal
 
@@ -91,26 +91,12 @@ class StaticHold(StrictModel):
         return value
 
 
-def _only_modelled(families: Iterable[str]) -> None:
-    for family in families:
-        if family not in MODELLED_FAMILIES:
-            raise FieldValueError(
-                (family,), f"{family} has no temperature model; modelled: {', '.join(MODELLED_FAMILIES)}"
-            )
-
-
 class TemperatureModel(StrictModel):
     method: TemperatureMethod = "pli"
     families: dict[PointFamily, TemperatureMethod] = Field(default_factory=dict)
     extrapolation: Literal["clamp", "linear"] = "clamp"
     # constant: one misalignment (the mean over the points) for all temperatures; model: per method.
     misalignment: Literal["constant", "model"] = "model"
-
-    @field_validator("families")
-    @classmethod
-    def _modelled(cls, value: dict[PointFamily, str]) -> dict[PointFamily, str]:
-        _only_modelled(value)
-        return value
 
     def method_for(self, family: str) -> str:
         """The method used for ``family`` (its override, else the default)."""
@@ -136,12 +122,6 @@ class Acceptance(StrictModel):
     accel_misalignment_urad: CoefficientLimit | None = Field(None, alias="accel.misalignment_urad")
     # Largest allowed |model − measured| at the validation points, per family, in its unit.
     validation_error: dict[PointFamily, PositiveFloat] = Field(default_factory=dict)
-
-    @field_validator("validation_error")
-    @classmethod
-    def _modelled(cls, value: dict[PointFamily, float]) -> dict[PointFamily, float]:
-        _only_modelled(value)
-        return value
 
     def limit_for(self, family: str) -> CoefficientLimit | None:
         """The coefficient limit of ``family`` (``gyro.bias_dph`` style), if any."""

@@ -18,7 +18,7 @@ from typing import Any
 import numpy as np
 
 from drivers.station import Uncertainty
-from procedures.coefficients import MODELLED_FAMILIES, POINT_FAMILIES, SENSOR_KEYS
+from procedures.coefficients import POINT_FAMILIES, SENSOR_KEYS
 from procedures.estimate.segment import StationInfo
 from procedures.model.calibration_json import CALIBRATION_FORMAT, Calibration
 from procedures.model.tempmodel import (
@@ -53,7 +53,7 @@ class AcceptanceLimit:
     """Limits on one coefficient family, each on every (off-diagonal) element; ``None`` = not judged.
 
     ``max_abs``: |coefficient| at each point; ``max_expanded_k2``: its expanded uncertainty;
-    ``max_validation_error``: the model's RMS error at the validation points (modelled families only).
+    ``max_validation_error``: the model's RMS error at the validation points.
     """
 
     max_abs: float | None = None
@@ -87,9 +87,6 @@ def acceptance_from_mapping(obj: Mapping[str, Any] | None) -> dict[str, Acceptan
                 "allowed: max_abs, max_expanded_k2, max_validation_error"
             )
         limits[family] = AcceptanceLimit(**limit)
-    for family, limit in limits.items():
-        if limit.max_validation_error is not None and family not in MODELLED_FAMILIES:
-            raise ValueError(f"acceptance.{family}.max_validation_error: {family} has no temperature model")
     return limits
 
 

@@ -147,6 +147,8 @@ class ModelledFamilies(_Strict, Generic[VectorPart, MatrixPart]):
     gyro_bias_dph: VectorPart = Field(alias="gyro.bias_dph")
     gyro_scale_factor_ppm: VectorPart = Field(alias="gyro.scale_factor_ppm")
     gyro_misalignment_urad: MatrixPart = Field(alias="gyro.misalignment_urad")
+    gyro_asymmetry_ppm: VectorPart = Field(alias="gyro.asymmetry_ppm")
+    gyro_nonlinearity_ppm: VectorPart = Field(alias="gyro.nonlinearity_ppm")
     accel_bias_ug: VectorPart = Field(alias="accel.bias_ug")
     accel_scale_factor_ppm: VectorPart = Field(alias="accel.scale_factor_ppm")
     accel_misalignment_urad: MatrixPart = Field(alias="accel.misalignment_urad")

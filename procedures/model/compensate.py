@@ -1,20 +1,21 @@
-"""Apply the temperature-compensated linear error model to IMU samples (docs/fitter.md, §7).
+"""Apply the temperature-compensated error model to IMU samples (docs/fitter.md, §7).
 
-    ω_in = (K(I+E))⁻¹(ω_out − D),   a_in = (Ka(I+M))⁻¹(a_out − A0)   at each sample's temperature.
+    ω_in = (I+E)⁻¹ r⁻¹(K⁻¹(ω_out − D)),   a_in = (Ka(I+M))⁻¹(a_out − A0)   at each sample's temperature,
 
-Units: gyro °/s in and out (D in °/h), accelerometer g in and out (A0 in µg); K = 1 + scale_factor_ppm·1e-6,
-E and M in µrad. Nonlinearity and asymmetry are reported by the fitter, not compensated.
+r the gyro's rate-dependent scale factor per axis, r(u) = (1 + asym/2·sgn u + nonlin·|u|/100)·u, the
+fitter's model (docs/fitter.md, §3). Units: gyro °/s in and out (D in °/h), accelerometer g in and out
+(A0 in µg); K = 1 + scale_factor_ppm·1e-6, asymmetry and nonlinearity ·1e-6, E and M in µrad.
 
 Speed without approximation: an IMU's temperature is quantised and changes slowly, so a block of
 samples holds few distinct temperature values. The model and the 3×3 inverses are evaluated exactly
 at each distinct value (runs of equal values found first, then ``np.unique`` over the runs), and every
-sample is corrected with the inverse of its own temperature — the same numbers as a per-sample
-evaluation, at the cost of a gather and a 3×3 product per sample.
+sample is corrected with the coefficients of its own temperature — the same numbers as a per-sample
+evaluation, at the cost of a few gathers and a 3×3 product per sample.
 """
 
 from __future__ import annotations
 
-from dataclasses import replace
+from dataclasses import dataclass, replace
 
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
@@ -34,6 +35,19 @@ def _element_names(family: str, array: FloatArray) -> list[str]:
     return [
         f"{family}[{i}][{j}]" for i in range(3) for j in range(3) if i != j and not np.isfinite(array[i, j])
     ]
+
+
+@dataclass(frozen=True)
+class Coefficients:
+    """The model at U temperatures in the units compensation works in."""
+
+    gyro_bias_dps: FloatArray  # D (U,3)
+    gyro_scale: FloatArray  # K (U,3)
+    gyro_half_asymmetry: FloatArray  # asym/2 (U,3)
+    gyro_nonlinearity_per_dps: FloatArray  # nonlin/100 (U,3), per °/s of |u|
+    gyro_misalignment_inverse: FloatArray  # (I+E)⁻¹ (U,3,3)
+    accel_bias_g: FloatArray  # A0 (U,3)
+    accel_inverse: FloatArray  # (Ka(I+M))⁻¹ (U,3,3)
 
 
 class Compensator:
@@ -71,18 +85,24 @@ class Compensator:
         """From a calibration's ``temperature_model``."""
         return cls(TemperatureModel.from_json(calibration.temperature_model.model_dump(by_alias=True)))
 
-    def coefficients(self, temps_c: ArrayLike) -> tuple[FloatArray, FloatArray, FloatArray, FloatArray]:
-        """At ``temps_c`` (U,): gyro bias °/s (U,3), (K(I+E))⁻¹ (U,3,3), accel bias g (U,3), (Ka(I+M))⁻¹."""
+    def coefficients(self, temps_c: ArrayLike) -> Coefficients:
+        """The model at ``temps_c`` (U,)."""
         temps = np.atleast_1d(np.asarray(temps_c, dtype=np.float64))
-        result: list[FloatArray] = []
-        for sensor, bias_key, bias_scale in (("gyro", "bias_dph", 1.0 / 3600.0), ("accel", "bias_ug", 1e-6)):
-            bias = self.model.evaluate(f"{sensor}.{bias_key}", temps) * bias_scale
-            scale = 1.0 + self.model.evaluate(f"{sensor}.scale_factor_ppm", temps) * 1e-6
-            misalignment = self.model.evaluate(f"{sensor}.misalignment_urad", temps) * 1e-6
-            # (K(I+E))⁻¹ = (I+E)⁻¹ K⁻¹: scale the columns of the inverse of I+E by 1/K.
-            inverse = _inverse3(np.eye(3) + misalignment) / scale[:, None, :]
-            result += [bias, inverse]
-        return result[0], result[1], result[2], result[3]
+        evaluate = self.model.evaluate
+        accel_scale = 1.0 + evaluate("accel.scale_factor_ppm", temps) * 1e-6
+        # (Ka(I+M))⁻¹ = (I+M)⁻¹ Ka⁻¹: scale the columns of the inverse of I+M by 1/Ka.
+        accel_inverse = (
+            _inverse3(np.eye(3) + evaluate("accel.misalignment_urad", temps) * 1e-6) / accel_scale[:, None, :]
+        )
+        return Coefficients(
+            gyro_bias_dps=evaluate("gyro.bias_dph", temps) / 3600.0,
+            gyro_scale=1.0 + evaluate("gyro.scale_factor_ppm", temps) * 1e-6,
+            gyro_half_asymmetry=evaluate("gyro.asymmetry_ppm", temps) * 0.5e-6,
+            gyro_nonlinearity_per_dps=evaluate("gyro.nonlinearity_ppm", temps) * 1e-8,
+            gyro_misalignment_inverse=_inverse3(np.eye(3) + evaluate("gyro.misalignment_urad", temps) * 1e-6),
+            accel_bias_g=evaluate("accel.bias_ug", temps) * 1e-6,
+            accel_inverse=accel_inverse,
+        )
 
     def compensate(
         self, gyro_dps: ArrayLike, accel_g: ArrayLike, temperature_c: ArrayLike
@@ -105,10 +125,35 @@ class Compensator:
             run_starts = np.flatnonzero(np.concatenate(([True], block_temps[1:] != block_temps[:-1])))
             distinct, run_code = np.unique(block_temps[run_starts], return_inverse=True)
             code = np.repeat(run_code, np.diff(np.append(run_starts, stop - start)))
-            gyro_bias, gyro_inverse, accel_bias, accel_inverse = self.coefficients(distinct)
-            _apply(gyro[start:stop], gyro_bias, gyro_inverse, code, gyro_out[start:stop])
-            _apply(accel[start:stop], accel_bias, accel_inverse, code, accel_out[start:stop])
+            c = self.coefficients(distinct)
+            rate_inputs = [
+                rate_input(
+                    (gyro[start:stop, j] - c.gyro_bias_dps[:, j].take(code)) / c.gyro_scale[:, j].take(code),
+                    c.gyro_half_asymmetry[:, j].take(code),
+                    c.gyro_nonlinearity_per_dps[:, j].take(code),
+                )
+                for j in range(3)
+            ]
+            _apply(rate_inputs, c.gyro_misalignment_inverse, code, gyro_out[start:stop])
+            centred = [accel[start:stop, j] - c.accel_bias_g[:, j].take(code) for j in range(3)]
+            _apply(centred, c.accel_inverse, code, accel_out[start:stop])
         return gyro_out, accel_out
+
+
+def rate_input(
+    scaled: FloatArray, half_asymmetry: FloatArray, nonlinearity_per_dps: FloatArray
+) -> FloatArray:
+    """u from z = (1 + h·sgn u + n·|u|)·u, elementwise (z the output less bias over K).
+
+    sgn u = sgn z, and |u| is the positive root of n·|u|² + b·|u| − |z| = 0 with b = 1 + h·sgn z, written
+    2|z|/(b + √(b² + 4n|z|)) so that it does not cancel as n → 0 (where it is |z|/b). Exact while the
+    model is monotonic, |u| < b/(2|n|): 5·10⁵ °/s at a nonlinearity of −100 ppm.
+    """
+    sign = np.sign(scaled)
+    magnitude = np.abs(scaled)
+    b = 1.0 + half_asymmetry * sign
+    root: FloatArray = 2.0 * magnitude / (b + np.sqrt(b * b + 4.0 * nonlinearity_per_dps * magnitude))
+    return sign * root
 
 
 def _inverse3(matrix: FloatArray) -> FloatArray:
@@ -132,19 +177,15 @@ def _inverse3(matrix: FloatArray) -> FloatArray:
     return inverse
 
 
-def _apply(
-    samples: FloatArray, bias: FloatArray, inverse: FloatArray, code: NDArray[np.intp], out: FloatArray
-) -> None:
-    """out[n] = inverse[code[n]] @ (samples[n] - bias[code[n]]), by columns (1-D gathers are several
-    times faster than gathering (n,3,3) matrices for einsum)."""
-    bias_columns = bias.T
+def _apply(columns: list[FloatArray], inverse: FloatArray, code: NDArray[np.intp], out: FloatArray) -> None:
+    """out[n] = inverse[code[n]] @ columns[:][n], by columns (1-D gathers are several times faster than
+    gathering (n,3,3) matrices for einsum)."""
     inverse_columns = inverse.reshape(-1, 9).T
-    centred = [samples[:, j] - bias_columns[j].take(code) for j in range(3)]
     for i in range(3):
         row = inverse_columns[3 * i].take(code)
-        row *= centred[0]
+        row *= columns[0]
         for j in (1, 2):
             term = inverse_columns[3 * i + j].take(code)
-            term *= centred[j]
+            term *= columns[j]
             row += term
         out[:, i] = row

@@ -74,8 +74,10 @@ def compensation_json(calibration: Calibration) -> dict[str, Any]:
         **_identity(calibration),
         "extrapolation": compensator.model.extrapolation,
         "equations": [
-            "w_in = inv(diag(1 + gyro.scale_factor_ppm*1e-6) (I + gyro.misalignment_urad*1e-6)) "
-            "(w_out_dps - gyro.bias_dph/3600)",
+            "z = (w_out_dps - gyro.bias_dph/3600) / (1 + gyro.scale_factor_ppm*1e-6)",
+            "u = sgn(z) 2|z| / (b + sqrt(b^2 + 4 n |z|)), b = 1 + gyro.asymmetry_ppm*0.5e-6*sgn(z), "
+            "n = gyro.nonlinearity_ppm*1e-8: per axis the inverse of z = (b + n|u|) u",
+            "w_in = inv(I + gyro.misalignment_urad*1e-6) u",
             "a_in = inv(diag(1 + accel.scale_factor_ppm*1e-6) (I + accel.misalignment_urad*1e-6)) "
             "(a_out_g - accel.bias_ug*1e-6)",
             "poly: sum_m coefficients[m] * ((T - centre_c)/scale_c)^m",
@@ -220,13 +222,34 @@ _C_HELPERS = {
 """,
 }
 
-_C_APPLY = """/* out = (diag(1 + sf_ppm*1e-6) (I + mis_urad*1e-6))^-1 (in - bias), by the adjugate of I+E. */
-static void fogcal_apply(const float in[3], const float bias[3], const float sf_ppm[3],
-                         const float mis_urad[9], float out[3])
+_C_APPLY = """/* y = (in - bias) / (1 + sf_ppm*1e-6), one axis. */
+static float fogcal_unscale(float in, float bias, float sf_ppm)
+{
+    return (in - bias) / (1.0f + sf_ppm * 1e-6f);
+}
+
+/* The rate input u of one gyro axis from y = (b + n|u|) u, b = 1 + asym_ppm*0.5e-6*sgn(u),
+ * n = nonlin_ppm*1e-8 per deg/s: sgn(u) = sgn(y), and |u| solves n|u|^2 + b|u| = |y|. Newton's method
+ * from |y|/b, whose relative error r = n|u|/b (2e-4 for 200 ppm at 100 deg/s) becomes r^3, r^7, r^15:
+ * below float precision after three steps for any r < 0.3, with no square root (no libm). */
+static float fogcal_rate_input(float y, float asym_ppm, float nonlin_ppm)
+{
+    float a = y < 0.0f ? -y : y;
+    float b = 1.0f + (y < 0.0f ? -0.5e-6f : 0.5e-6f) * asym_ppm;
+    float n = nonlin_ppm * 1e-8f;
+    float v = a / b;
+    int k;
+    for (k = 0; k < 3; ++k) {
+        v -= (v * (b + n * v) - a) / (b + 2.0f * n * v);
+    }
+    return y < 0.0f ? -v : v;
+}
+
+/* out = (I + mis_urad*1e-6)^-1 y, by the adjugate. */
+static void fogcal_unmisalign(const float y[3], const float mis_urad[9], float out[3])
 {
     float m[9];
     float inv[9];
-    float y[3];
     float det;
     int i;
     for (i = 0; i < 9; ++i) {
@@ -245,9 +268,6 @@ static void fogcal_apply(const float in[3], const float bias[3], const float sf_
     inv[7] = m[1] * m[6] - m[0] * m[7];
     inv[8] = m[0] * m[4] - m[1] * m[3];
     det = m[0] * inv[0] + m[1] * inv[3] + m[2] * inv[6];
-    for (i = 0; i < 3; ++i) {
-        y[i] = (in[i] - bias[i]) / (1.0f + sf_ppm[i] * 1e-6f);
-    }
     for (i = 0; i < 3; ++i) {
         out[i] = (inv[3 * i] * y[0] + inv[3 * i + 1] * y[1] + inv[3 * i + 2] * y[2]) / det;
     }
@@ -282,7 +302,8 @@ def compensation_c(calibration: Calibration) -> tuple[str, str]:
             "#ifndef FOGCAL_CALIBRATION_H",
             "#define FOGCAL_CALIBRATION_H",
             "",
-            "/* One sample at temp_c: gyro_out = (K(I+E))^-1 (gyro_dps - D); accel_out with A0, Ka, M. */",
+            "/* One sample at temp_c: gyro_out = (I+E)^-1 r^-1(K^-1 (gyro_dps - D)), r the asymmetry and",
+            " * nonlinearity per axis; accel_out = (Ka(I+M))^-1 (accel_g - A0). */",
             "void fogcal_compensate(float temp_c, const float gyro_dps[3], const float accel_g[3],",
             "                       float gyro_out[3], float accel_out[3]);",
             "",
@@ -305,6 +326,8 @@ def compensation_c(calibration: Calibration) -> tuple[str, str]:
         "gyro.bias_dph": "gyro_bias_dph",
         "gyro.scale_factor_ppm": "gyro_sf_ppm",
         "gyro.misalignment_urad": "gyro_mis_urad",
+        "gyro.asymmetry_ppm": "gyro_asym_ppm",
+        "gyro.nonlinearity_ppm": "gyro_nonlin_ppm",
         "accel.bias_ug": "accel_bias_ug",
         "accel.scale_factor_ppm": "accel_sf_ppm",
         "accel.misalignment_urad": "accel_mis_urad",
@@ -313,17 +336,19 @@ def compensation_c(calibration: Calibration) -> tuple[str, str]:
         "void fogcal_compensate(float temp_c, const float gyro_dps[3], const float accel_g[3],",
         "                       float gyro_out[3], float accel_out[3])",
         "{",
-        "    float gyro_bias_dph[3], gyro_sf_ppm[3], gyro_mis_urad[9];",
+        "    float gyro_bias_dph[3], gyro_sf_ppm[3], gyro_mis_urad[9], gyro_asym_ppm[3], gyro_nonlin_ppm[3];",
         "    float accel_bias_ug[3], accel_sf_ppm[3], accel_mis_urad[9];",
-        "    float gyro_bias_dps[3], accel_bias_g[3];",
+        "    float gyro_u[3], accel_y[3];",
         "    int i;",
         *(_c_family_call(model.families[f], local) for f, local in locals_and_calls.items()),
         "    for (i = 0; i < 3; ++i) {",
-        "        gyro_bias_dps[i] = gyro_bias_dph[i] / 3600.0f;",
-        "        accel_bias_g[i] = accel_bias_ug[i] * 1e-6f;",
+        "        gyro_u[i] = fogcal_rate_input(fogcal_unscale(gyro_dps[i], gyro_bias_dph[i] / 3600.0f, "
+        "gyro_sf_ppm[i]),",
+        "                                      gyro_asym_ppm[i], gyro_nonlin_ppm[i]);",
+        "        accel_y[i] = fogcal_unscale(accel_g[i], accel_bias_ug[i] * 1e-6f, accel_sf_ppm[i]);",
         "    }",
-        "    fogcal_apply(gyro_dps, gyro_bias_dps, gyro_sf_ppm, gyro_mis_urad, gyro_out);",
-        "    fogcal_apply(accel_g, accel_bias_g, accel_sf_ppm, accel_mis_urad, accel_out);",
+        "    fogcal_unmisalign(gyro_u, gyro_mis_urad, gyro_out);",
+        "    fogcal_unmisalign(accel_y, accel_mis_urad, accel_out);",
         "}",
         "",
     ]

@@ -18,7 +18,7 @@ from procedures.estimate.segment import SegmentRecord
 from procedures.model.calibration import assemble_calibration
 from procedures.model.calibration_json import dumps_calibration
 from procedures.model.tempmodel import FAMILY_SHAPES, TemperatureModelOptions
-from tests.procedures.calpoints import campaign_points
+from tests.procedures.calpoints import campaign_points, truth_coefficients
 
 EPOCH_NS = 1_767_225_600_000_000_000
 NS_PER_S = 1_000_000_000
@@ -35,15 +35,6 @@ PROCEDURE_META = {"name": "quick", "sha256": "0" * 64}
 NOISE_RATE_HZ = 50
 NOISE_RECORD_S = 1200
 AXES = ("x", "y", "z")
-
-
-def truth_coefficients(family: str) -> np.ndarray:
-    """The polynomial coefficients (in T − 20 °C, constant first) of ``calpoints.smooth_truth``."""
-    shape = FAMILY_SHAPES[family]
-    rng = np.random.default_rng(MODELLED_FAMILIES.index(family))
-    scale = {"bias_dph": 3.0, "scale_factor_ppm": 300.0, "misalignment_urad": 400.0, "bias_ug": 200.0}
-    size = scale[family.split(".")[1]]
-    return np.array([rng.normal(0.0, size * f, shape) for f in (1.0, 0.02, 4e-4, 1e-5)])
 
 
 def truth_yaml() -> dict[str, Any]:

@@ -28,8 +28,8 @@ pytestmark = pytest.mark.slow
 # bias instability became flicker noise (issue 13), with the software version and the procedure file's
 # sha256 blanked: a renovation must leave every other byte as it was.
 CALIBRATION_DIGEST = {
-    "quick": "7675d841f5dfd4a841fdb3e4fdbd83663bb71fc56676ab506bffa1ac88567479",
-    "full_temperature_tripartite": "d6fa2a1a6628ab9a2f7961b5ca608a799caed08d36e42dd3f7dcb91cf600df39",
+    "quick": "dd06a5752c76435629c73f20f55a52ae1aa269360afddd7b2c594b5462108ffb",
+    "full_temperature_tripartite": "53ba1419d769961e8828a6b7ad3063dbfe0b232b6ecec2570427f78126521279",
 }
 
 

@@ -187,8 +187,8 @@ def test_every_number_in_the_point_tables_equals_calibration_json(
                     if len(index) == 2 and index[0] == index[1]:
                         continue
                     assert f"{sensor}.{key}" + "".join(f"[{i}]" for i in index) in names
-    # 6 points × (24 coefficients, 24 + 3 lever-arm σ, 24 expanded uncertainties).
-    assert compared == 6 * 75
+    # 6 points × (30 coefficients, 30 + 3 lever-arm σ, 30 expanded uncertainties).
+    assert compared == 6 * 93
 
 
 def test_dry_run_says_simulation_and_shows_truth(

@@ -13,17 +13,28 @@ from procedures.model.tempmodel import FAMILY_SHAPES
 Truth = Callable[[str, float], np.ndarray]
 
 
+def truth_coefficients(family: str) -> np.ndarray:
+    """The per-element cubic of ``smooth_truth``: coefficients in (T − 20 °C), constant first."""
+    shape = FAMILY_SHAPES[family]
+    rng = np.random.default_rng(MODELLED_FAMILIES.index(family))
+    scale = {
+        "bias_dph": 3.0,
+        "scale_factor_ppm": 300.0,
+        "misalignment_urad": 400.0,
+        "asymmetry_ppm": 100.0,
+        "nonlinearity_ppm": 200.0,
+        "bias_ug": 200.0,
+    }
+    size = scale[family.split(".")[1]]
+    return np.array([rng.normal(0.0, size * f, shape) for f in (1.0, 0.02, 4e-4, 1e-5)])
+
+
 def smooth_truth(family: str, temp_c: float) -> np.ndarray:
     """A smooth, non-trivial truth per family: cubic in (T - 20) with per-element coefficients."""
-    shape = FAMILY_SHAPES[family]
-    seed = MODELLED_FAMILIES.index(family)
-    rng = np.random.default_rng(seed)
-    scale = {"bias_dph": 3.0, "scale_factor_ppm": 300.0, "misalignment_urad": 400.0, "bias_ug": 200.0}
-    size = scale[family.split(".")[1]]
-    c0, c1, c2, c3 = (rng.normal(0.0, size * f, shape) for f in (1.0, 0.02, 4e-4, 1e-5))
+    c0, c1, c2, c3 = truth_coefficients(family)
     x = temp_c - 20.0
     value = c0 + c1 * x + c2 * x**2 + c3 * x**3
-    if len(shape) == 2:
+    if value.ndim == 2:
         np.fill_diagonal(value, 0.0)
     return value
 
@@ -58,8 +69,8 @@ def make_point(
             "bias_dph": value("gyro.bias_dph"),
             "scale_factor_ppm": value("gyro.scale_factor_ppm"),
             "misalignment_urad": value("gyro.misalignment_urad"),
-            "asymmetry_ppm": None,
-            "nonlinearity_ppm": None,
+            "asymmetry_ppm": value("gyro.asymmetry_ppm"),
+            "nonlinearity_ppm": value("gyro.nonlinearity_ppm"),
         },
         "accel": {
             "bias_ug": value("accel.bias_ug"),
@@ -72,8 +83,8 @@ def make_point(
                 "bias_dph": sigma("gyro.bias_dph"),
                 "scale_factor_ppm": sigma("gyro.scale_factor_ppm"),
                 "misalignment_urad": sigma("gyro.misalignment_urad"),
-                "asymmetry_ppm": None,
-                "nonlinearity_ppm": None,
+                "asymmetry_ppm": sigma("gyro.asymmetry_ppm"),
+                "nonlinearity_ppm": sigma("gyro.nonlinearity_ppm"),
             },
             "accel": {
                 "bias_ug": sigma("accel.bias_ug"),

@@ -119,8 +119,8 @@ def test_acceptance_limits_by_family(tmp_path: Path) -> None:
     ("section", "field"),
     [
         ("acceptance:\n  lever_arm_m: {max_abs: 0.1}", "acceptance.lever_arm_m"),
-        ("acceptance:\n  validation_error: {gyro.asymmetry_ppm: 5}", "acceptance.validation_error"),
-        ("temperature_model:\n  families: {gyro.nonlinearity_ppm: pli}", "temperature_model.families"),
+        ("acceptance:\n  validation_error: {lever_arm_m: 5}", "acceptance.validation_error"),
+        ("temperature_model:\n  families: {lever_arm_m: pli}", "temperature_model.families"),
     ],
 )
 def test_no_limit_or_model_for_a_family_the_model_does_not_produce(

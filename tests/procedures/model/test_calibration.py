@@ -117,7 +117,7 @@ def test_expanded_uncertainty_combines_sigma_and_the_budget() -> None:
     misalignment = np.array(expanded["gyro"]["misalignment_urad"])
     assert np.all(np.diag(misalignment) == 0.0)
     assert misalignment[0, 1] == pytest.approx(2 * math.hypot(1.0, 50.0))
-    assert expanded["gyro"]["asymmetry_ppm"] is None
+    assert expanded["gyro"]["asymmetry_ppm"] == [2.0, 2.0, 2.0]  # σ = 1, no systematic term
     assert list(expanded) == ["gyro", "accel"]
 
 
@@ -202,8 +202,6 @@ def test_bad_input_is_a_clear_error() -> None:
         acceptance_from_mapping({"gyro.drift": {"max_abs": 1.0}})
     with pytest.raises(ValueError, match="unknown limit 'max'"):
         acceptance_from_mapping({"gyro.bias_dph": {"max": 1.0}})
-    with pytest.raises(ValueError, match="has no temperature model"):
-        acceptance_from_mapping({"gyro.asymmetry_ppm": {"max_validation_error": 1.0}})
     for bad in (-1.0, float("inf"), float("nan")):
         with pytest.raises(ValueError, match="time_base_ppm"):
             Uncertainty(time_base_ppm=bad)

@@ -1,4 +1,4 @@
-"""Compensation: exact inverse of the linear error model at each sample's temperature."""
+"""Compensation: exact inverse of the error model at each sample's temperature."""
 
 from __future__ import annotations
 
@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 
 from procedures.model.calibration import assemble_calibration
-from procedures.model.compensate import Compensator
+from procedures.model.compensate import Compensator, rate_input
 from procedures.model.tempmodel import TemperatureModel, TemperatureModelOptions
 from tests.procedures.calpoints import campaign_points
 
@@ -16,16 +16,20 @@ OPTIONS = TemperatureModelOptions(
 
 
 def _forward(model: TemperatureModel, omega_dps, accel_g, temps_c):
-    """ω_out = D + K(I+E)ω_in, a_out = A0 + Ka(I+M)a_in, one sample at a time."""
+    """The world's model one sample at a time: u = (I+E)ω_in,
+    ω_out = D + K(1 + asym/2·sgn u + nonlin·|u|/100)·u per axis, a_out = A0 + Ka(I+M)a_in."""
     gyro_out, accel_out = [], []
     for w, a, t in zip(omega_dps, accel_g, temps_c, strict=True):
         d = model.evaluate("gyro.bias_dph", [t])[0] / 3600.0
         k = 1.0 + model.evaluate("gyro.scale_factor_ppm", [t])[0] * 1e-6
         e = model.evaluate("gyro.misalignment_urad", [t])[0] * 1e-6
+        asym = model.evaluate("gyro.asymmetry_ppm", [t])[0] * 1e-6
+        nonlin = model.evaluate("gyro.nonlinearity_ppm", [t])[0] * 1e-6
         a0 = model.evaluate("accel.bias_ug", [t])[0] * 1e-6
         ka = 1.0 + model.evaluate("accel.scale_factor_ppm", [t])[0] * 1e-6
         m = model.evaluate("accel.misalignment_urad", [t])[0] * 1e-6
-        gyro_out.append(d + np.diag(k) @ (np.eye(3) + e) @ w)
+        u = (np.eye(3) + e) @ w
+        gyro_out.append(d + k * (1.0 + asym / 2.0 * np.sign(u) + nonlin * np.abs(u) / 100.0) * u)
         accel_out.append(a0 + np.diag(ka) @ (np.eye(3) + m) @ a)
     return np.array(gyro_out), np.array(accel_out)
 
@@ -57,12 +61,19 @@ def test_blocks_and_unsorted_temperatures_give_the_per_sample_answer() -> None:
     accel = rng.normal(0, 1, (n, 3))
     gyro_out, accel_out = compensator.compensate(gyro, accel, temps)
     picks = rng.choice(n, 200, replace=False)
-    d, g_inv, a0, a_inv = compensator.coefficients(temps[picks])
-    assert np.allclose(gyro_out[picks], np.einsum("nij,nj->ni", g_inv, gyro[picks] - d), rtol=0, atol=1e-12)
-    assert np.allclose(
-        accel_out[picks], np.einsum("nij,nj->ni", a_inv, accel[picks] - a0), rtol=0, atol=1e-14
+    c = compensator.coefficients(temps[picks])
+    u = rate_input(
+        (gyro[picks] - c.gyro_bias_dps) / c.gyro_scale, c.gyro_half_asymmetry, c.gyro_nonlinearity_per_dps
     )
-    reference = np.linalg.solve(np.linalg.inv(g_inv), (gyro[picks] - d)[:, :, None])[:, :, 0]
+    expected = np.einsum("nij,nj->ni", c.gyro_misalignment_inverse, u)
+    assert np.allclose(gyro_out[picks], expected, rtol=0, atol=1e-12)
+    assert np.allclose(
+        accel_out[picks],
+        np.einsum("nij,nj->ni", c.accel_inverse, accel[picks] - c.accel_bias_g),
+        rtol=0,
+        atol=1e-14,
+    )
+    reference = np.linalg.solve(np.linalg.inv(c.gyro_misalignment_inverse), u[:, :, None])[:, :, 0]
     assert np.allclose(gyro_out[picks], reference, rtol=0, atol=1e-11)
 
 
@@ -81,9 +92,9 @@ def test_from_calibration_json_and_nominal_for_undetermined_elements() -> None:
     )
     compensator = Compensator.from_calibration(calibration)
     assert compensator.uncompensated == ("gyro.misalignment_urad[1][0]", "accel.bias_ug[2]")
-    _, _, accel_bias, gyro_inverse = compensator.coefficients([25.0])
-    assert accel_bias[0, 2] == 0.0
-    assert np.isfinite(gyro_inverse).all()
+    coefficients = compensator.coefficients([25.0])
+    assert coefficients.accel_bias_g[0, 2] == 0.0
+    assert np.isfinite(coefficients.gyro_misalignment_inverse).all()
 
 
 def test_bad_shapes_are_rejected() -> None:

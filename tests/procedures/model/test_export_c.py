@@ -1,4 +1,5 @@
-"""Exports: the generated C compiles warning-free and agrees with the Python compensation; CSV and JSON."""
+"""Exports: the generated C compiles warning-free and agrees with the Python compensation, which on the
+simulated world leaves under 5 ppm of scale-factor error; CSV and JSON."""
 
 from __future__ import annotations
 
@@ -13,11 +14,19 @@ import numpy as np
 import pytest
 
 from procedures.coefficients import MODELLED_FAMILIES
+from procedures.estimate.earth import up_in_body, vertical_earth_rate_dps
+from procedures.estimate.fit import fit_point
 from procedures.model.calibration import assemble_calibration
+from procedures.model.calibration_json import Calibration
 from procedures.model.compensate import Compensator
 from procedures.model.export import export_calibration
 from procedures.model.tempmodel import TemperatureModelOptions
+from simulators.scenario import Scenario, ScenarioPlan, station_info
+from simulators.truth import parse_truth
+from simulators.world import World
 from tests.procedures.calpoints import campaign_points
+from tests.procedures.conftest import EPOCH_NS
+from tests.procedures.estimate.test_fit_recovery import NOISE_FREE_TRUTH
 
 DRIVER = r"""
 #include <stdio.h>
@@ -27,24 +36,29 @@ int main(int argc, char **argv)
 {
     FILE *in;
     FILE *out;
-    float t, g[3], a[3], go[3], ao[3];
+    float sample[7], result[6];
     if (argc != 3) {
         return 2;
     }
-    in = fopen(argv[1], "r");
-    out = fopen(argv[2], "w");
+    in = fopen(argv[1], "rb");
+    out = fopen(argv[2], "wb");
     if (in == NULL || out == NULL) {
         return 3;
     }
-    while (fscanf(in, "%f %f %f %f %f %f %f", &t, &g[0], &g[1], &g[2], &a[0], &a[1], &a[2]) == 7) {
-        fogcal_compensate(t, g, a, go, ao);
-        fprintf(out, "%.9g %.9g %.9g %.9g %.9g %.9g\n", go[0], go[1], go[2], ao[0], ao[1], ao[2]);
+    /* Native floats: temperature, gyro[3], accel[3] in; gyro[3], accel[3] out. */
+    while (fread(sample, sizeof(float), 7, in) == 7) {
+        fogcal_compensate(sample[0], &sample[1], &sample[4], &result[0], &result[3]);
+        if (fwrite(result, sizeof(float), 6, out) != 6) {
+            return 4;
+        }
     }
     fclose(in);
     fclose(out);
     return 0;
 }
 """
+
+needs_gcc = pytest.mark.skipif(shutil.which("gcc") is None, reason="gcc is not installed")
 
 CONFIGURATIONS = {
     "pli-clamp": TemperatureModelOptions(),
@@ -71,12 +85,10 @@ def _calibration(options: TemperatureModelOptions) -> dict[str, Any]:
     )
 
 
-@pytest.mark.skipif(shutil.which("gcc") is None, reason="gcc is not installed")
-@pytest.mark.parametrize("configuration", sorted(CONFIGURATIONS))
-def test_c_export_compiles_and_matches_python(tmp_path: Path, configuration: str) -> None:
-    calibration = _calibration(CONFIGURATIONS[configuration])
-    header, source = export_calibration(calibration, "c", tmp_path)
-    assert "SN-0042" in header.read_text() and "ab" * 32 in source.read_text()
+def _run_c(calibration: Calibration, tmp_path: Path, samples: np.ndarray) -> np.ndarray:
+    """The exported C compiled warning-free and run on ``samples`` (N, 7: temperature, gyro, accel),
+    which should be float32 values already."""
+    _, source = export_calibration(calibration, "c", tmp_path)
     (tmp_path / "driver.c").write_text(DRIVER)
     binary = tmp_path / "driver"
     subprocess.run(
@@ -98,17 +110,27 @@ def test_c_export_compiles_and_matches_python(tmp_path: Path, configuration: str
         check=True,
         capture_output=True,
     )
+    inputs = tmp_path / "samples.f32"
+    samples.astype(np.float32).tofile(inputs)
+    results = tmp_path / "results.f32"
+    subprocess.run([str(binary), str(inputs), str(results)], check=True, timeout=60)
+    c_out = np.fromfile(results, dtype=np.float32).astype(np.float64).reshape(-1, 6)
+    assert c_out.shape == (samples.shape[0], 6)
+    return c_out
+
+
+@needs_gcc
+@pytest.mark.parametrize("configuration", sorted(CONFIGURATIONS))
+def test_c_export_compiles_and_matches_python(tmp_path: Path, configuration: str) -> None:
+    calibration = _calibration(CONFIGURATIONS[configuration])
+    header, source = export_calibration(calibration, "c", tmp_path)
+    assert "SN-0042" in header.read_text() and "ab" * 32 in source.read_text()
     rng = np.random.default_rng(11)
     n = 10_000
     temps = rng.uniform(-40.0, 80.0, n).astype(np.float32).astype(np.float64)
     gyro = rng.uniform(-300.0, 300.0, (n, 3)).astype(np.float32).astype(np.float64)
     accel = rng.uniform(-3.0, 3.0, (n, 3)).astype(np.float32).astype(np.float64)
-    samples = tmp_path / "samples.txt"
-    np.savetxt(samples, np.column_stack([temps, gyro, accel]), fmt="%.9g")
-    results = tmp_path / "results.txt"
-    subprocess.run([str(binary), str(samples), str(results)], check=True, timeout=60)
-    c_out = np.loadtxt(results)
-    assert c_out.shape == (n, 6)
+    c_out = _run_c(calibration, tmp_path, np.column_stack([temps, gyro, accel]))
     gyro_py, accel_py = Compensator.from_calibration(calibration).compensate(gyro, accel, temps)
     for c_vectors, py_vectors in ((c_out[:, :3], gyro_py), (c_out[:, 3:], accel_py)):
         error = np.linalg.norm(c_vectors - py_vectors, axis=1)
@@ -151,11 +173,14 @@ def test_csv_export_has_one_row_per_node_and_element(tmp_path: Path) -> None:
         "value",
     ]
     counts = {family: sum(r["family"] == family for r in rows) for family in MODELLED_FAMILIES}
-    # poly3 (4 coeff × 3), pli (5 nodes × 3), constant (9), poly2 (3 × 3), pli (5 × 3), constant (9)
+    # poly3 (4 coeff × 3), poly1 (2 × 3), constant (9), pli (5 nodes × 3) twice, poly2 (3 × 3),
+    # pli (5 × 3), constant (9)
     assert counts == {
         "gyro.bias_dph": 12,
         "gyro.scale_factor_ppm": 6,
         "gyro.misalignment_urad": 9,
+        "gyro.asymmetry_ppm": 15,
+        "gyro.nonlinearity_ppm": 15,
         "accel.bias_ug": 9,
         "accel.scale_factor_ppm": 15,
         "accel.misalignment_urad": 9,
@@ -169,3 +194,45 @@ def test_csv_export_has_one_row_per_node_and_element(tmp_path: Path) -> None:
 def test_unknown_format_is_rejected(tmp_path: Path) -> None:
     with pytest.raises(ValueError, match="not one of json, csv, c"):
         export_calibration(_calibration(TemperatureModelOptions()), "xml", tmp_path)
+
+
+@needs_gcc
+def test_compensation_leaves_under_5_ppm_of_scale_factor_error_at_every_rate(tmp_path: Path) -> None:
+    """Issue 13's acceptance: a noise-free point of the simulated world (asymmetry 100/−60/80 ppm,
+    nonlinearity 200/150/−120 ppm) fitted and compensated, in Python and in the compiled C."""
+    world = World(parse_truth(NOISE_FREE_TRUTH, name="noise_free"), 1, EPOCH_NS)
+    plan = ScenarioPlan(setpoints_c=(20.0,), soak_s=60.0, restabilise_s=1.0, static_hold_s=20.0)
+    point = Scenario(world, plan).run_point(0, 20.0)
+    station = station_info(world)
+    result = fit_point(point.segments, station, index=0, setpoint_c=20.0)
+    calibration = assemble_calibration(
+        [result.to_json()],
+        imu={"model": "SIM-FOG", "serial": "0001"},
+        station=station,
+        procedure={"name": "full_temperature_tripartite", "sha256": "0" * 64},
+        campaign={"start_ns": point.start_ns, "end_ns": point.end_ns},
+        software_version="test",
+    )
+    compensator = Compensator.from_calibration(calibration)
+    assert compensator.uncompensated == ()
+    imu_by_segment = {s.record.segment_id: s.imu for s in point.segments}
+    windows = [m for m in result.segment_means if m.record.kind == "rate"]
+    assert sorted({abs(round(m.rate_dps)) for m in windows}) == [10, 50, 100]
+    imu = [
+        imu_by_segment[m.record.segment_id].window(m.window_start_ns - 1, m.window_end_ns) for m in windows
+    ]
+    samples = np.vstack([np.column_stack([i.temperature_c, i.gyro_dps, i.accel_g]) for i in imu])
+    samples = samples.astype(np.float32).astype(np.float64)
+    python_gyro, _ = compensator.compensate(samples[:, 1:4], samples[:, 4:], samples[:, 0])
+    c_gyro = _run_c(calibration, tmp_path, samples)[:, :3]
+    assert np.all(np.abs(c_gyro - python_gyro) <= 2e-7 * np.linalg.norm(python_gyro, axis=1)[:, None] + 1e-9)
+
+    # Whole revolutions: the horizontal Earth rate averages out of each window's mean input.
+    vertical_dps = vertical_earth_rate_dps(station.latitude_deg)
+    bounds = np.cumsum([0] + [len(i) for i in imu])
+    for k, mean in enumerate(windows):
+        expected = up_in_body(mean.record.pose) * (mean.rate_dps + vertical_dps)
+        for name, gyro in (("python", python_gyro), ("c", c_gyro)):
+            residual = gyro[bounds[k] : bounds[k + 1]].mean(axis=0) - expected
+            error_ppm = float(np.linalg.norm(residual)) / abs(mean.rate_dps) * 1e6
+            assert error_ppm < 5.0, f"{name} {mean.record.segment_id}: {error_ppm:.3f} ppm"
