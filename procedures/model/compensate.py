@@ -178,8 +178,8 @@ def _inverse3(matrix: FloatArray) -> FloatArray:
 
 
 def _apply(columns: list[FloatArray], inverse: FloatArray, code: NDArray[np.intp], out: FloatArray) -> None:
-    """out[n] = inverse[code[n]] @ columns[:][n], by columns (1-D gathers are several times faster than
-    gathering (n,3,3) matrices for einsum)."""
+    """out[n] = inverse[code[n]] @ (columns[0][n], columns[1][n], columns[2][n]), by columns (1-D gathers
+    are several times faster than gathering (n,3,3) matrices for einsum)."""
     inverse_columns = inverse.reshape(-1, 9).T
     for i in range(3):
         row = inverse_columns[3 * i].take(code)
