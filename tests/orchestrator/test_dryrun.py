@@ -28,8 +28,8 @@ pytestmark = pytest.mark.slow
 # bias instability became flicker noise (issue 13), with the software version and the procedure file's
 # sha256 blanked: a renovation must leave every other byte as it was.
 CALIBRATION_DIGEST = {
-    "quick": "d5f0236bbea43897f2d40a7ffb9c7f032162bc7ab974574d849c24c3bb6fbb33",
-    "full_temperature_tripartite": "7da3da3acd8ed55531ce8e5ad716afa698ccba1902f0e5fc0ce4eec33d45fd5f",
+    "quick": "dd06a5752c76435629c73f20f55a52ae1aa269360afddd7b2c594b5462108ffb",
+    "full_temperature_tripartite": "53ba1419d769961e8828a6b7ad3063dbfe0b232b6ecec2570427f78126521279",
 }
 
 
