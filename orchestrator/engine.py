@@ -1019,6 +1019,8 @@ class Engine:
         self.journal.record_point(step.point, point)
         self.journal.mark_done(step.id, self.clock.now_ns(), path.name)
         self.view.point(point)
+        for finding in result.findings:
+            self.view.message(f"point {step.point}: {finding}")
         for seg_id in [s.id for s in self.plan if s.point == step.point and s.kind != "noise"]:
             self._segments.pop(seg_id, None)
 

@@ -41,6 +41,4 @@ temperature_model:
   extrapolation: clamp
   misalignment: model
 fit:
-  gyro_bias_instability_dph: 0.1
-  accel_bias_instability_ug: 10
   segment_mean: harmonic

@@ -14,6 +14,7 @@ from dataclasses import dataclass, field, replace
 import numpy as np
 
 from procedures.estimate.segment import ImuArrays, Segment, SegmentRecord, StationInfo, TableArrays
+from procedures.measure.schema import Procedure
 from simulators.world import World
 
 _NS = 1_000_000_000
@@ -45,6 +46,24 @@ class ScenarioPlan:
         """The point's poses; every other point in reverse, so the fixture carries over between points."""
         ordered = list(dict.fromkeys([*self.rate_poses, *self.static_poses]))
         return ordered[::-1] if point_index % 2 else ordered
+
+
+def plan_for(procedure: Procedure) -> ScenarioPlan:
+    """The scenario of a procedure's segment plan: its points, poses, rates, settling and holds (always
+    ABBA; soak and re-stabilisation take the plan's default lab time)."""
+    statics = [*procedure.rate_poses, *procedure.position_poses] if procedure.static_in_rate_poses else []
+    return ScenarioPlan(
+        setpoints_c=tuple(procedure.temperatures_c),
+        rate_poses=tuple(procedure.rate_poses),
+        static_poses=tuple(statics or procedure.position_poses),
+        rates_dps=tuple(procedure.rates_dps),
+        revolutions=procedure.revolutions,
+        settle_revolutions=procedure.settle.revolutions,
+        settle_min_s=procedure.settle.min_s,
+        static_hold_s=procedure.static_hold.duration_s,
+        azimuths_deg=tuple(procedure.static_hold.azimuths_deg),
+        accel_dps2=procedure.accel_dps2,
+    )
 
 
 @dataclass

@@ -19,7 +19,7 @@ from __future__ import annotations
 
 import math
 from collections.abc import Sequence
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from typing import Any
 
 import numpy as np
@@ -37,7 +37,19 @@ from procedures.estimate.earth import (
     vertical_earth_rate_dps,
 )
 from procedures.estimate.segment import Segment, StationInfo
-from procedures.estimate.windows import SegmentMean, WindowError, WindowSettings, segment_mean
+from procedures.estimate.variance import (
+    ChannelModel,
+    ComponentEstimate,
+    estimate_components,
+    estimate_components_without_data,
+)
+from procedures.estimate.windows import (
+    SegmentMean,
+    WindowError,
+    WindowSettings,
+    segment_mean,
+    with_long_run_variance,
+)
 
 FloatArray = NDArray[np.float64]
 
@@ -57,10 +69,11 @@ class FitError(ValueError):
 
 @dataclass(frozen=True)
 class FitOptions:
-    """Fitter settings. Noise floors are the 1σ wander of a segment mean between segments."""
+    """Fitter settings. The bias instabilities are optional priors (docs/fitter.md, §2): ``None`` uses the
+    value each point's data give."""
 
-    gyro_bias_instability_dph: float = 0.1
-    accel_bias_instability_ug: float = 10.0
+    gyro_bias_instability_dph: float | None = None
+    accel_bias_instability_ug: float | None = None
     windows: WindowSettings = field(default_factory=WindowSettings)
     # Rates whose magnitudes differ by less than this fraction are one magnitude.
     rate_magnitude_tolerance_rel: float = 0.05
@@ -73,6 +86,13 @@ class FitOptions:
     temperature_span_limit_c: float = 1.0
     # Correlation-time band of the bias-instability model (procedures.estimate.drift).
     bias_instability_band_s: tuple[float, float] = (2.0, 2.0e4)
+    # What the model itself resolves (docs/fitter.md, §5: the table tilt's second-order terms): added to
+    # every window mean's variance, so noise-free data do not fail the χ² checks on that residue.
+    model_resolution_dph: float = 1e-3
+    model_resolution_ug: float = 1e-2
+    # One bias instability for a sensor's three axes unless a likelihood-ratio test rejects that at this
+    # probability (docs/fitter.md, §2).
+    axis_homogeneity_probability: float = 0.05
 
 
 @dataclass(frozen=True)
@@ -126,6 +146,49 @@ class QualityCheck:
 
 
 @dataclass(frozen=True)
+class SensorNoise:
+    """One sensor's noise at a point: white density from the windows, bias instability from the fit.
+
+    ``white`` is the pooled long-run variance per sample (value units²), ``interval_s`` the sample
+    interval; ``drift`` the REML outcome in (value units)² per unit kernel; ``unit`` converts a value unit
+    to the reported one (3600 for °/s → °/h, 1e6 for g → µg); ``white_factor`` converts √(white·Δt) to
+    the reported density.
+    """
+
+    white: FloatArray
+    interval_s: float
+    drift: ComponentEstimate
+    unit: float
+    white_factor: float
+    prior: float | None
+
+    def to_json(self, density: str, instability: str) -> dict[str, Any]:
+        d = self.drift
+        upper = np.sqrt(d.upper) * self.unit
+        return {
+            density: _json_list(np.sqrt(self.white * self.interval_s) * self.white_factor),
+            instability: _json_list(np.sqrt(d.used) * self.unit),
+            f"{instability}_measured": _json_list(np.sqrt(np.maximum(d.measured, 0.0)) * self.unit),
+            f"{instability}_upper": _json_list(upper),
+            f"{instability}_prior": None if self.prior is None else float(self.prior),
+            "source": d.source,
+            "axes_pooled": d.pooled,
+        }
+
+
+@dataclass(frozen=True)
+class PointNoise:
+    gyro: SensorNoise
+    accel: SensorNoise
+
+    def to_json(self) -> dict[str, Any]:
+        return {
+            "gyro": self.gyro.to_json("arw_deg_rthr", "bias_instability_dph"),
+            "accel": self.accel.to_json("vrw_mps_rthr", "bias_instability_ug"),
+        }
+
+
+@dataclass(frozen=True)
 class PointResult:
     """One temperature point's result; :meth:`to_json` is the point object of ``calibration.json``."""
 
@@ -141,6 +204,7 @@ class PointResult:
     lever_arm_sigma_m: FloatArray
     unobservable: tuple[str, ...]
     checks: dict[str, QualityCheck]
+    noise: PointNoise
     findings: tuple[str, ...] = ()
     segment_means: tuple[SegmentMean, ...] = field(default=(), repr=False)
 
@@ -163,6 +227,7 @@ class PointResult:
                 "lever_arm_m": _json_list_or_null(self.lever_arm_sigma_m),
             },
             "unobservable": list(self.unobservable),
+            "noise": self.noise.to_json(),
             "quality": {
                 "checks": {name: check.to_json() for name, check in self.checks.items()},
                 "pass": self.passed,
@@ -303,6 +368,35 @@ class _GyroFit:
     scale_factor: FloatArray  # K (NaN where not determined)
     chi2: float
     dof: int
+    drift: ComponentEstimate
+
+
+def _variance_components(
+    models: Sequence[ChannelModel], prior: float | None, options: FitOptions
+) -> ComponentEstimate:
+    return estimate_components(
+        models,
+        prior,
+        homogeneity_probability=options.axis_homogeneity_probability,
+        false_alarm=options.false_alarm_per_check,
+    )
+
+
+def _gyro_drift(
+    designs: Sequence[FloatArray],
+    observed: FloatArray,
+    white: FloatArray,
+    kernel: FloatArray,
+    prior_dph: float | None,
+    options: FitOptions,
+) -> ComponentEstimate:
+    """The three gyro channels' bias-instability variances, (°/s)² per unit kernel, by REML over each
+    channel's own fit."""
+    if observed.shape[0] == 0:
+        return estimate_components_without_data(3, None if prior_dph is None else 0.0)
+    models = [ChannelModel(designs[c], observed[:, c], white[:, c], kernel) for c in range(3)]
+    prior = None if prior_dph is None else (prior_dph / _DPH_PER_DPS) ** 2
+    return _variance_components(models, prior, options)
 
 
 def _fit_gyro(rate_means: Sequence[SegmentMean], station: StationInfo, options: FitOptions) -> _GyroFit:
@@ -316,10 +410,9 @@ def _fit_gyro(rate_means: Sequence[SegmentMean], station: StationInfo, options: 
     # The measured table rate is the regressor; its error enters each axis as the table axis's share of it.
     if any(m.rate_var for m in rate_means):
         white = white + np.array([m.rate_var * _input_body(m.record.pose, 1.0) ** 2 for m in rate_means])
-    drift = (
-        _drift_kernel(rate_means, options.bias_instability_band_s)
-        * (options.gyro_bias_instability_dph / _DPH_PER_DPS) ** 2
-    )
+    kernel = _drift_kernel(rate_means, options.bias_instability_band_s)
+    prior = options.gyro_bias_instability_dph
+    drift: ComponentEstimate | None = None
 
     nonlinear = []
     for axis in range(3):
@@ -334,13 +427,20 @@ def _fit_gyro(rate_means: Sequence[SegmentMean], station: StationInfo, options: 
     for _ in range(2 if any(nonlinear) else 1):
         solutions = []
         u = inputs @ (np.eye(3) + misalignment).T
+        designs = []
         for axis in range(3):
             columns = [np.ones(n), inputs[:, 0], inputs[:, 1], inputs[:, 2]]
             if nonlinear[axis]:
                 on = u[:, axis]
                 columns += [np.abs(on), on * np.abs(on) / 100.0]
-            design = np.column_stack(columns)
-            solutions.append(_solve_gls(design, observed[:, axis], np.diag(white[:, axis]) + drift))
+            designs.append(np.column_stack(columns))
+        if drift is None:
+            # The variance components from the first pass's designs: the second pass moves the
+            # nonlinear columns at second order only.
+            drift = _gyro_drift(designs, observed, white, kernel, prior, options)
+        for axis, design in enumerate(designs):
+            cov = np.diag(white[:, axis]) + drift.used[axis] * kernel
+            solutions.append(_solve_gls(design, observed[:, axis], cov))
         for i in range(3):
             for j in range(3):
                 if j != i:
@@ -375,6 +475,7 @@ def _fit_gyro(rate_means: Sequence[SegmentMean], station: StationInfo, options: 
         1.0 + value["sf"] / _PPM,
         chi2,
         dof,
+        drift if drift is not None else estimate_components_without_data(3, prior),
     )
 
 
@@ -395,14 +496,44 @@ def _static_row(pose: str, channel: int, gravity_g: float) -> FloatArray:
     return row
 
 
-def _accel_noise(means: Sequence[SegmentMean], options: FitOptions) -> FloatArray:
-    """Covariance of the stacked rows (mean-major, 3 channels each): white + drift, channels independent."""
-    drift = (
-        _drift_kernel(means, options.bias_instability_band_s)
-        * (options.accel_bias_instability_ug / _UG_PER_G) ** 2
-    )
+def _accel_noise(means: Sequence[SegmentMean], options: FitOptions, drift: FloatArray) -> FloatArray:
+    """Covariance of the stacked rows (mean-major, 3 channels each): white + drift, channels independent,
+    ``drift`` the three channels' bias-instability variances (g² per unit kernel)."""
+    kernel = _drift_kernel(means, options.bias_instability_band_s)
     white = np.array([m.accel_var for m in means]).reshape(-1)
-    return np.asarray(np.kron(drift, np.eye(3)) + np.diag(white), dtype=np.float64)
+    return np.asarray(np.kron(kernel, np.diag(drift)) + np.diag(white), dtype=np.float64)
+
+
+def _accel_drift(
+    static_means: Sequence[SegmentMean],
+    rate_means: Sequence[SegmentMean],
+    static_rows: FloatArray,
+    gravity_g: float,
+    options: FitOptions,
+) -> ComponentEstimate:
+    """The accelerometers' bias-instability variances by REML over the static and the rotating means
+    together: a rotating mean is the static model of its pose plus the centripetal term in the lever arm
+    (S ≈ I there: REML needs only the column space). Rows are mean-major, three channels each."""
+    prior_ug = options.accel_bias_instability_ug
+    prior = None if prior_ug is None else (prior_ug / _UG_PER_G) ** 2
+    means = [*static_means, *rate_means]
+    if not means:
+        return estimate_components_without_data(3, prior)
+    rows = [np.hstack((static_rows, np.zeros((static_rows.shape[0], 3))))]
+    for mean in rate_means:
+        up = up_in_body(mean.record.pose)
+        centripetal = -(math.radians(mean.rate_dps) ** 2 / G0_MPS2) * (np.eye(3) - np.outer(up, up))
+        for channel in range(3):
+            row = np.zeros(_ACCEL_PARAMS + 3)
+            row[:_ACCEL_PARAMS] = _static_row(mean.record.pose, channel, gravity_g)
+            row[_ACCEL_PARAMS:] = centripetal[channel]
+            rows.append(row[None, :])
+    design = np.vstack(rows)
+    observed = np.array([m.accel_g for m in means])
+    white = np.array([m.accel_var for m in means])
+    kernel = _drift_kernel(means, options.bias_instability_band_s)
+    models = [ChannelModel(design[c::3], observed[:, c], white[:, c], kernel) for c in range(3)]
+    return _variance_components(models, prior, options)
 
 
 @dataclass(frozen=True)
@@ -410,9 +541,15 @@ class _AccelFit:
     coefficients: AccelCoefficients
     sigma: AccelCoefficients
     solution: _Solution
+    drift: ComponentEstimate
 
 
-def _fit_accel(static_means: Sequence[SegmentMean], gravity_g: float, options: FitOptions) -> _AccelFit:
+def _fit_accel(
+    static_means: Sequence[SegmentMean],
+    rate_means: Sequence[SegmentMean],
+    gravity_g: float,
+    options: FitOptions,
+) -> _AccelFit:
     rows = []
     for mean in static_means:
         table_to_body = body_to_table(mean.record.pose).T
@@ -427,7 +564,9 @@ def _fit_accel(static_means: Sequence[SegmentMean], gravity_g: float, options: F
             row[13] = gravity_g * tilt_b[channel]
             rows.append(row)
     observed = np.array([m.accel_g for m in static_means]).reshape(-1)
-    sol = _solve_gls(np.array(rows).reshape(-1, _ACCEL_PARAMS), observed, _accel_noise(static_means, options))
+    design = np.array(rows).reshape(-1, _ACCEL_PARAMS)
+    drift = _accel_drift(static_means, rate_means, design, gravity_g, options)
+    sol = _solve_gls(design, observed, _accel_noise(static_means, options, drift.used))
     x, cov = sol.x, sol.cov
     bias, bias_sigma = x[:3] * _UG_PER_G, np.sqrt(np.diag(cov)[:3]) * _UG_PER_G
     sf, sf_sigma = np.full(3, np.nan), np.full(3, np.nan)
@@ -442,7 +581,7 @@ def _fit_accel(static_means: Sequence[SegmentMean], gravity_g: float, options: F
             if j != i:
                 mis[i, j], mis_sigma[i, j] = _ratio(_scale_index(i, j), ii, x, cov, _URAD_PER_RAD)
     return _AccelFit(
-        AccelCoefficients(bias, sf, mis), AccelCoefficients(bias_sigma, sf_sigma, mis_sigma), sol
+        AccelCoefficients(bias, sf, mis), AccelCoefficients(bias_sigma, sf_sigma, mis_sigma), sol, drift
     )
 
 
@@ -478,7 +617,7 @@ def _fit_lever_arm(
     if not design:
         return _LeverArmFit(np.full(3, np.nan), np.full(3, np.nan), 0.0, 0)
     n_static = 3 * len(static_means)
-    joint = _accel_noise([*static_means, *rate_means], options)
+    joint = _accel_noise([*static_means, *rate_means], options, accel.drift.used)
     chosen = n_static + np.array(rows)
     sigma_ss = joint[:n_static, :n_static]
     sigma_rs = joint[np.ix_(chosen, np.arange(n_static))]
@@ -533,6 +672,43 @@ def _earth_rate_check(
     return QualityCheck(ratio - 1.0, limit, abs(ratio - 1.0) <= limit)
 
 
+def _pooled(means: Sequence[SegmentMean], options: FitOptions) -> tuple[list[SegmentMean], FloatArray, float]:
+    """The means with their variances from the long-run variance pooled per channel over all of them
+    (one kind of window of one point: same sensor, same temperature, same motion) plus the model's
+    resolution, that variance and the mean sample interval."""
+    if not means:
+        return [], np.full(6, np.nan), math.nan
+    long_run = np.sum([m.noise_sum for m in means], axis=0) / sum(m.noise_count for m in means)
+    interval_s = sum(m.duration_s for m in means) / sum(m.n_samples for m in means)
+    gyro_floor = (options.model_resolution_dph / _DPH_PER_DPS) ** 2
+    accel_floor = (options.model_resolution_ug / _UG_PER_G) ** 2
+    pooled = []
+    for mean in means:
+        m = with_long_run_variance(mean, long_run)
+        pooled.append(replace(m, gyro_var=m.gyro_var + gyro_floor, accel_var=m.accel_var + accel_floor))
+    return pooled, long_run, interval_s
+
+
+def _noise_findings(noise: PointNoise) -> list[str]:
+    """One line per sensor whose configured bias instability the data reject or cannot check."""
+    lines = []
+    for name, sensor, unit in (("gyro", noise.gyro, "°/h"), ("accelerometer", noise.accel, "µg")):
+        drift, prior = sensor.drift, sensor.prior
+        measured = ", ".join(f"{math.sqrt(max(v, 0.0)) * sensor.unit:.3g}" for v in drift.measured)
+        if drift.source == "measured_prior_rejected":
+            lines.append(
+                f"{name} bias instability: this point's data give [{measured}] {unit}, the configured "
+                f"{prior:g} {unit} is rejected (likelihood ratio {drift.prior_lr:.1f}); the fit uses the "
+                "measured value"
+            )
+        elif drift.source == "prior_unverified":
+            lines.append(
+                f"{name} bias instability: the configured {prior:g} {unit} is used unverified: this point's "
+                "data cannot tell it from 0"
+            )
+    return lines
+
+
 def _names(prefix: str, values: FloatArray) -> list[str]:
     if values.ndim == 1:
         return [f"{prefix}[{i}]" for i in range(values.size) if not math.isfinite(values[i])]
@@ -570,13 +746,31 @@ def fit_point(
         except WindowError as exc:
             unusable += 1
             findings.append(str(exc))
-    rate_means = [m for m in means if m.record.kind == "rate"]
-    static_means = [m for m in means if m.record.kind == "static"]
+    rate_means, rate_white, rate_interval_s = _pooled([m for m in means if m.record.kind == "rate"], options)
+    static_means, static_white, static_interval_s = _pooled(
+        [m for m in means if m.record.kind == "static"], options
+    )
+    pooled = {"rate": iter(rate_means), "static": iter(static_means)}
+    means = [next(pooled[m.record.kind]) for m in means]
     gravity_g = station.gravity_mps2 / G0_MPS2
 
     gyro = _fit_gyro(rate_means, station, options)
-    accel = _fit_accel(static_means, gravity_g, options)
+    accel = _fit_accel(static_means, rate_means, gravity_g, options)
     lever = _fit_lever_arm(rate_means, static_means, accel, gravity_g, options)
+    noise = PointNoise(
+        SensorNoise(
+            rate_white[:3], rate_interval_s, gyro.drift, _DPH_PER_DPS, 60.0, options.gyro_bias_instability_dph
+        ),
+        SensorNoise(
+            static_white[3:],
+            static_interval_s,
+            accel.drift,
+            _UG_PER_G,
+            G0_MPS2 * 60.0,
+            options.accel_bias_instability_ug,
+        ),
+    )
+    findings += _noise_findings(noise)
 
     unobservable = (
         _names("gyro.bias_dph", gyro.coefficients.bias_dph)
@@ -642,6 +836,7 @@ def fit_point(
         lever_arm_sigma_m=lever.sigma_m,
         unobservable=tuple(unobservable),
         checks=checks,
+        noise=noise,
         findings=tuple(findings),
         segment_means=tuple(means),
     )

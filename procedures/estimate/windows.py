@@ -9,7 +9,7 @@ out. A static segment's window is the hold after the table has come to rest.
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from typing import Literal
 
 import numpy as np
@@ -38,16 +38,23 @@ class WindowSettings:
     plateau_tolerance_rel: float = 0.01
     plateau_tolerance_dps: float = 0.05
     rest_tolerance_dps: float = 0.05
+    # Block length of the within-window noise estimate (docs/fitter.md, §1): long against an output
+    # filter's correlation time (8 ms at 20 Hz), short against every window.
+    noise_block_s: float = 0.5
 
 
 @dataclass(frozen=True)
 class SegmentMean:
     """One segment reduced to its window mean, the variance of that mean and the 1/rev harmonics.
 
-    ``*_var`` is the variance of the mean from the within-window white noise (estimated from the data);
+    ``*_var`` is the variance of the mean from the within-window noise: the per-sample long-run variance
+    (block Allan variance, :func:`long_run_sums`) times ``mean_factor``; the fitter replaces the window's
+    own long-run variance by the one pooled over the point (:func:`with_long_run_variance`).
     ``*_harmonic`` are the 1/rev cosine and sine coefficients in table angle (zero for a static hold).
     ``rate_var`` is the variance of ``rate_dps`` from the uncertainty of host-timed table readings (zero
-    when the table latched its time).
+    when the table latched its time). ``noise_sum``/``noise_count`` (per channel: gyro x y z, accel x y z)
+    are the window's long-run variance sums; ``mean_factor`` is the variance of (mean, cos, sin)
+    coefficients per unit per-sample variance.
     """
 
     record: SegmentRecord
@@ -65,6 +72,9 @@ class SegmentMean:
     gyro_harmonic: NDArray[np.float64]
     gyro_harmonic_var: NDArray[np.float64]
     accel_harmonic: NDArray[np.float64]
+    noise_sum: NDArray[np.float64]
+    noise_count: int
+    mean_factor: NDArray[np.float64]
     rate_var: float = 0.0
 
     @property
@@ -83,13 +93,45 @@ def _longest_run(mask: NDArray[np.bool_]) -> tuple[int, int] | None:
     return int(starts[best]), int(stops[best]) - 1
 
 
-def _white_variance(samples: NDArray[np.float64]) -> NDArray[np.float64]:
-    # First differences remove everything slow (1/rev terms, drift), so this is the per-sample white
-    # noise variance whatever the signal does; for white noise E[(y[n+1]-y[n])²] = 2σ².
-    if samples.shape[0] < 3:
+def long_run_sums(
+    values: NDArray[np.float64], residual: NDArray[np.float64], block: int
+) -> tuple[NDArray[np.float64], int]:
+    """Per channel, the sum of m·(b_(k+m) − b_k)²/2 over overlapping blocks of m = ``block`` samples
+    (b the block means), and the number of terms: their ratio is m·σ²_Allan(m), the long-run variance
+    per sample (the spectral density at 0, in sample units) of noise whose correlation ends well within
+    m samples. Differences of adjacent blocks remove everything slow, as first differences would, but
+    keep the correlation a low-pass filter puts between neighbouring samples. The result is at least the
+    float64 rounding of ``values``, so that noise-free data keep a positive definite covariance."""
+    n = residual.shape[0]
+    m = max(1, min(block, (n - 1) // 2))
+    if n < 3:
         raise WindowError("fewer than 3 samples in the window")
-    diffs = np.diff(samples, axis=0)
-    return np.asarray(np.einsum("ij,ij->j", diffs, diffs) / (2.0 * diffs.shape[0]), dtype=np.float64)
+    sums = np.vstack((np.zeros((1, residual.shape[1])), np.cumsum(residual, axis=0)))
+    block_sums = sums[m:] - sums[:-m]
+    diffs = block_sums[m:] - block_sums[:-m]
+    count = int(diffs.shape[0])
+    rounding = (np.finfo(np.float64).eps * np.max(np.abs(values), axis=0)) ** 2
+    sums = np.maximum(np.einsum("ij,ij->j", diffs, diffs) / (2.0 * m), rounding * count)
+    return np.asarray(sums, dtype=np.float64), count
+
+
+def _block_samples(t_ns: NDArray[np.int64], settings: WindowSettings) -> int:
+    if t_ns.size < 2:
+        return 1
+    interval_s = float(t_ns[-1] - t_ns[0]) / _NS_PER_S / (t_ns.size - 1)
+    return max(1, round(settings.noise_block_s / interval_s)) if interval_s > 0.0 else 1
+
+
+def with_long_run_variance(mean: SegmentMean, long_run: NDArray[np.float64]) -> SegmentMean:
+    """``mean`` with the variances of its coefficients from the per-sample long-run variance ``long_run``
+    (6 channels) instead of its own window's estimate."""
+    coef_var = np.outer(mean.mean_factor, long_run)
+    return replace(
+        mean,
+        gyro_var=coef_var[0, :3].copy(),
+        accel_var=coef_var[0, 3:].copy(),
+        gyro_harmonic_var=coef_var[1:, :3].T.copy() if mean.revolutions else mean.gyro_harmonic_var,
+    )
 
 
 def _rate_window(segment: Segment, settings: WindowSettings) -> SegmentMean:
@@ -133,13 +175,12 @@ def _rate_window(segment: Segment, settings: WindowSettings) -> SegmentMean:
         raise WindowError(f"segment {record.segment_id}: no IMU samples in the window")
     theta = np.radians(np.interp(t_imu_s[lo:hi], run_t, run_angle))
     values = np.hstack((imu.gyro_dps[lo:hi], imu.accel_g[lo:hi]))
-    white = _white_variance(values)
     cos_t, sin_t = np.cos(theta), np.sin(theta)
+    regressors = np.column_stack((np.ones_like(theta), cos_t, sin_t))
     if settings.method == "harmonic":
-        regressors = np.column_stack((np.ones_like(theta), cos_t, sin_t))
         normal_inv = np.linalg.inv(regressors.T @ regressors)
         coef = normal_inv @ (regressors.T @ values)
-        coef_var = np.outer(np.diag(normal_inv), white)
+        mean_factor = np.diag(normal_inv)
     else:
         # Trapezoidal weights in angle, the end samples stretched to the window edges so the weights sum
         # to exactly the window's angle: the mean is then ∫y dθ / Θ.
@@ -150,7 +191,11 @@ def _rate_window(segment: Segment, settings: WindowSettings) -> SegmentMean:
         total = float(np.sum(weights))
         basis = np.vstack((weights, 2.0 * weights * cos_t, 2.0 * weights * sin_t)) / total
         coef = basis @ values
-        coef_var = np.outer(np.sum(basis**2, axis=1), white)
+        mean_factor = np.sum(basis**2, axis=1)
+    # The noise is what the window's own model (mean and 1/rev terms) leaves.
+    block = _block_samples(imu.t_ns[lo:hi], settings)
+    noise_sum, noise_count = long_run_sums(values, values - regressors @ coef, block)
+    coef_var = np.outer(mean_factor, noise_sum / noise_count)
     return SegmentMean(
         record=record,
         window_start_ns=record.start_ns + round(start_s * _NS_PER_S),
@@ -167,6 +212,9 @@ def _rate_window(segment: Segment, settings: WindowSettings) -> SegmentMean:
         gyro_harmonic=coef[1:, :3].T.copy(),
         gyro_harmonic_var=coef_var[1:, :3].T.copy(),
         accel_harmonic=coef[1:, 3:].T.copy(),
+        noise_sum=noise_sum,
+        noise_count=noise_count,
+        mean_factor=mean_factor,
         rate_var=rate_var,
     )
 
@@ -211,9 +259,10 @@ def _static_window(segment: Segment, settings: WindowSettings) -> SegmentMean:
     if hi - lo < 3:
         raise WindowError(f"segment {record.segment_id}: no IMU samples at rest after settling")
     values = np.hstack((imu.gyro_dps[lo:hi], imu.accel_g[lo:hi]))
-    white = _white_variance(values)
     mean = np.mean(values, axis=0)
     n = int(hi - lo)
+    noise_sum, noise_count = long_run_sums(values, values - mean, _block_samples(imu.t_ns[lo:hi], settings))
+    long_run = noise_sum / noise_count
     return SegmentMean(
         record=record,
         window_start_ns=int(imu.t_ns[lo]),
@@ -225,11 +274,14 @@ def _static_window(segment: Segment, settings: WindowSettings) -> SegmentMean:
         temperature_c=float(np.mean(imu.temperature_c[lo:hi])),
         gyro_dps=mean[:3].copy(),
         accel_g=mean[3:].copy(),
-        gyro_var=white[:3] / n,
-        accel_var=white[3:] / n,
+        gyro_var=long_run[:3] / n,
+        accel_var=long_run[3:] / n,
         gyro_harmonic=np.zeros((3, 2)),
         gyro_harmonic_var=np.zeros((3, 2)),
         accel_harmonic=np.zeros((3, 2)),
+        noise_sum=noise_sum,
+        noise_count=noise_count,
+        mean_factor=np.array([1.0 / n, 0.0, 0.0]),
     )
 
 

@@ -154,9 +154,10 @@ class Acceptance(StrictModel):
 class Fit(StrictModel):
     """Point-fitter settings."""
 
-    # Floors on the bias drift between the segments of a point, added to each segment's noise σ.
-    gyro_bias_instability_dph: NonNegativeFloat = 0.1
-    accel_bias_instability_ug: NonNegativeFloat = 10.0
+    # Optional priors on the bias instability (docs/fitter.md, §2): left out, each point's data give it;
+    # set, it is used where the point's data agree with it and reported where they do not.
+    gyro_bias_instability_dph: NonNegativeFloat | None = None
+    accel_bias_instability_ug: NonNegativeFloat | None = None
     # harmonic: y = c0 + c1·cosθ + c2·sinθ over integer revolutions; angle_weighted: mean weighted by dθ.
     segment_mean: Literal["harmonic", "angle_weighted"] = "harmonic"
 

@@ -168,6 +168,7 @@ def _point(
     result["validation"] = bool(point.get("validation", False))
     result["expanded_uncertainty_k2"] = expanded_uncertainty_k2(point, budget)
     result["unobservable"] = list(point.get("unobservable") or [])
+    result["noise"] = point.get("noise")
     quality = dict(point.get("quality") or {})
     checks = dict(quality.get("checks") or {})
     for family, limit in limits.items():

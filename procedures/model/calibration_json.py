@@ -95,6 +95,38 @@ class Quality(_Strict):
     passed: bool = Field(alias="pass")
 
 
+NoiseSource = Literal["measured", "prior", "prior_unverified", "measured_prior_rejected", "unmeasured"]
+
+
+class GyroPointNoise(_Strict):
+    """The noise the fit used for the gyros (docs/fitter.md, §2)."""
+
+    arw_deg_rthr: Vector
+    bias_instability_dph: Vector
+    bias_instability_dph_measured: Vector
+    bias_instability_dph_upper: Vector
+    bias_instability_dph_prior: float | None
+    source: NoiseSource
+    axes_pooled: bool
+
+
+class AccelPointNoise(_Strict):
+    """The noise the fit used for the accelerometers."""
+
+    vrw_mps_rthr: Vector
+    bias_instability_ug: Vector
+    bias_instability_ug_measured: Vector
+    bias_instability_ug_upper: Vector
+    bias_instability_ug_prior: float | None
+    source: NoiseSource
+    axes_pooled: bool
+
+
+class PointNoise(_Strict):
+    gyro: GyroPointNoise
+    accel: AccelPointNoise
+
+
 class Point(_Strict):
     """One temperature point."""
 
@@ -108,6 +140,8 @@ class Point(_Strict):
     sigma: PointSigma
     expanded_uncertainty_k2: ExpandedUncertainty
     unobservable: list[str]
+    # Null in a point fitted before the fitter measured its noise.
+    noise: PointNoise | None
     quality: Quality
 
 

@@ -24,12 +24,12 @@ from tests.orchestrator.truth_scores import assert_within, campaign_z_scores
 
 pytestmark = pytest.mark.slow
 
-# sha256 of the calibration.json of `fogcal dry-run [--procedure quick]` (seed 1) since the simulator's
-# bias instability became flicker noise (issue 13), with the software version and the procedure file's
+# sha256 of the calibration.json of `fogcal dry-run [--procedure quick]` (seed 1) since the fitter measures
+# its own noise (issue 13), with the software version and the procedure file's
 # sha256 blanked: a renovation must leave every other byte as it was.
 CALIBRATION_DIGEST = {
-    "quick": "d5f0236bbea43897f2d40a7ffb9c7f032162bc7ab974574d849c24c3bb6fbb33",
-    "full_temperature_tripartite": "7da3da3acd8ed55531ce8e5ad716afa698ccba1902f0e5fc0ce4eec33d45fd5f",
+    "quick": "232e34bdde2f74c80ce1e8723f778c1291f502b1c5a10e5b410539db8e1bcce1",
+    "full_temperature_tripartite": "096926e757dc1381ab908caa66bad842879999018cd85ad9eded1800531054f5",
 }
 
 

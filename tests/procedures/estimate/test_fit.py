@@ -8,11 +8,18 @@ import math
 
 import numpy as np
 import pytest
+from scipy import signal
 
 from procedures.estimate.drift import window_mean_covariance
 from procedures.estimate.fit import FitError, fit_point
 from procedures.estimate.segment import ImuArrays, Segment, SegmentRecord, StationInfo, TableArrays
-from procedures.estimate.windows import MeanMethod, WindowError, WindowSettings, segment_mean
+from procedures.estimate.windows import (
+    MeanMethod,
+    WindowError,
+    WindowSettings,
+    segment_mean,
+    with_long_run_variance,
+)
 from tests.procedures.conftest import SeedFit
 
 RATE_HZ = 200.0
@@ -80,7 +87,49 @@ def test_white_noise_variance_of_a_window_mean_is_estimated_from_the_data() -> N
     segment, _ = _rate_segment(50.0, duration_s=40.0, rng=rng)
     mean = segment_mean(segment, WindowSettings())
     expected = 0.01**2 / mean.n_samples
-    assert mean.gyro_var == pytest.approx(np.full(3, expected), rel=0.1)
+    # One window's block estimate has about 1.5·(window / block) ≈ 40 degrees of freedom here (σ 22 %);
+    # the fitter pools a point's windows.
+    assert mean.gyro_var == pytest.approx(np.full(3, expected), rel=0.6)
+    pooled = with_long_run_variance(mean, np.full(6, 0.01**2))
+    assert pooled.gyro_var == pytest.approx(np.full(3, expected), rel=1e-3)
+
+
+def _static_segment(values: np.ndarray, index: int) -> Segment:
+    start_ns = 10**18 + index * 10**11
+    t_ns = start_ns + np.arange(values.shape[0], dtype=np.int64) * round(1e9 / RATE_HZ)
+    t_table = np.arange(start_ns, int(t_ns[-1]) + 1, round(1e9 / POLL_HZ), dtype=np.int64)
+    record = SegmentRecord(f"s{index}", 0, 20.0, "+Z", "static", 0.0, 0.0, start_ns, int(t_ns[-1]))
+    imu = ImuArrays(
+        t_ns, np.arange(t_ns.size, dtype=np.int64), values, values.copy(), np.full(t_ns.size, 20.0)
+    )
+    return Segment(record, imu, TableArrays(t_table, np.zeros(t_table.size), np.zeros(t_table.size)))
+
+
+@pytest.mark.parametrize("filter_hz", [None, 20.0])
+def test_window_mean_variance_follows_the_datas_own_correlation(filter_hz: float | None) -> None:
+    """White noise through a first-order low-pass (the simulator's output filter), 400 windows of 10 s:
+    the pooled block estimate gives each window mean a σ within 30 % of the means' spread; first
+    differences see only the sample-to-sample variance, right for white noise alone."""
+    rng = np.random.default_rng(11)
+    windows, n = 400, int(10 * RATE_HZ)
+    white = rng.normal(0.0, 0.01, (windows, n + 200, 3))
+    if filter_hz is None:
+        values = white[:, 200:]
+    else:
+        alpha = 1.0 - math.exp(-2.0 * math.pi * filter_hz / RATE_HZ)
+        values = signal.lfilter([alpha], [1.0, alpha - 1.0], white, axis=1)[:, 200:]
+    means = [
+        segment_mean(_static_segment(v, i), WindowSettings(static_settle_s=0.0)) for i, v in enumerate(values)
+    ]
+    spread = np.std([m.gyro_dps for m in means], axis=0)
+    long_run = np.sum([m.noise_sum for m in means], axis=0) / sum(m.noise_count for m in means)
+    sigma = np.sqrt(with_long_run_variance(means[0], long_run).gyro_var)
+    first_difference = np.sqrt(np.mean(np.diff(values, axis=1) ** 2, axis=(0, 1)) / 2.0 / means[0].n_samples)
+    assert sigma == pytest.approx(spread, rel=0.3)
+    if filter_hz is None:
+        assert first_difference == pytest.approx(spread, rel=0.3)
+    else:
+        assert np.all(first_difference < 0.7 * spread)
 
 
 def test_a_segment_shorter_than_one_revolution_after_settling_has_no_window() -> None:
@@ -117,6 +166,7 @@ POINT_KEYS = {
     "lever_arm_m",
     "sigma",
     "unobservable",
+    "noise",
     "quality",
 }
 GYRO_KEYS = {"bias_dph", "scale_factor_ppm", "misalignment_urad", "asymmetry_ppm", "nonlinearity_ppm"}

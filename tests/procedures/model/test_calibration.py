@@ -94,6 +94,7 @@ def test_top_level_shape_and_point_order() -> None:
         "sigma",
         "expanded_uncertainty_k2",
         "unobservable",
+        "noise",
         "quality",
     ]
     model = calibration["temperature_model"]
