@@ -33,6 +33,7 @@ if str(BENCH_DIR.parent) not in sys.path:
     sys.path.insert(0, str(BENCH_DIR.parent))
 
 import numpy as np  # noqa: E402
+import yaml  # noqa: E402
 
 from bench.common import Result, print_results  # noqa: E402
 from procedures.estimate.drift import window_mean_covariance  # noqa: E402
@@ -43,7 +44,7 @@ from procedures.measure.schema import Procedure, builtin_procedure_path, load_pr
 from procedures.model.calibration import assemble_calibration  # noqa: E402
 from procedures.settings import assembler_kwargs, fit_options  # noqa: E402
 from simulators.scenario import Scenario, plan_for, station_info  # noqa: E402
-from simulators.truth import Truth, default_truth  # noqa: E402
+from simulators.truth import Truth, default_truth, parse_truth  # noqa: E402
 from simulators.world import World  # noqa: E402
 
 EPOCH_NS = 1_767_225_600_000_000_000
@@ -72,7 +73,7 @@ def random_truth(seed: int) -> tuple[Truth, dict[str, float]]:
         "vrw": _log_uniform(rng, 0.005, 0.05),
         "accel_b": _log_uniform(rng, 2.0, 60.0),
     }
-    data = default_truth().model_dump(mode="json")
+    data = yaml.safe_load(default_truth().to_yaml())
     data["gyro"]["arw_deg_rthr"] = noise["arw"]
     data["gyro"]["bias_instability_dph"] = noise["gyro_b"]
     data["gyro"]["rate_random_walk_dph_rthr"] = {a: float(rng.uniform(0.0, 0.05)) for a in "xyz"}
@@ -82,7 +83,7 @@ def random_truth(seed: int) -> tuple[Truth, dict[str, float]]:
     if seed % 2:
         noise["filter_hz"] = float(rng.uniform(20.0, 80.0))
         data["imu"]["output_filter_hz"] = noise["filter_hz"]
-    return Truth.model_validate(data), noise
+    return parse_truth(yaml.safe_dump(data), name=f"noise-{seed}"), noise
 
 
 def _off_diagonal(values: np.ndarray) -> np.ndarray:

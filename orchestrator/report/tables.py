@@ -375,6 +375,7 @@ def noise_rows(
     truth_keys = {
         "gyro_arw_deg_rthr": ("gyro", "arw_deg_rthr"),
         "gyro_bias_instability_dph": ("gyro", "bias_instability_dph"),
+        "gyro_rate_random_walk_dph_rthr": ("gyro", "rate_random_walk_dph_rthr"),
         "accel_vrw_mps_rthr": ("accel", "vrw_mps_rthr"),
         "accel_bias_instability_ug": ("accel", "bias_instability_ug"),
     }
@@ -382,6 +383,7 @@ def noise_rows(
         ("gyro_arw_deg_rthr", "Gyro angle random walk", "°/√h"),
         ("gyro_bias_instability_dph", "Gyro bias instability", "°/h"),
         ("gyro_bias_instability_tau_s", "  at τ", "s"),
+        ("gyro_rate_random_walk_dph_rthr", "Gyro rate random walk", "°/h/√h"),
         ("accel_vrw_mps_rthr", "Accelerometer velocity random walk", "m/s/√h"),
         ("accel_bias_instability_ug", "Accelerometer bias instability", "µg"),
         ("accel_bias_instability_tau_s", "  at τ", "s"),

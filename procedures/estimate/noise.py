@@ -3,8 +3,12 @@
 allantools computes σ(τ) (``oadev``, ``data_type="freq"``: the samples are rates, the label does not
 change the units). The coefficients are ours:
 
-- random walk (ARW, VRW): a line of slope −½ in log σ–log τ fitted over the short-τ region where the
-  local slope is close to −½, read at τ = 1 s; N[°/√h] = 60·N[°/√s].
+- random walk (ARW, VRW): a line of slope −½ in log σ–log τ fitted over the longest run of τ, anywhere
+  on the curve, where the local slope is close to −½ (an output filter flattens the shortest τ), read
+  at τ = 1 s; N[°/√h] = 60·N[°/√s].
+- rate random walk (gyros): likewise a line of slope +½ over the longest run where the local slope is
+  close to +½, read at τ = 3 s (σ² = K²τ/3); K[°/h/√h] = 60·K[°/h/√s]. null when the curve has no such
+  run (a record too short for the walk to rise above the floor).
 - bias instability: the flat floor (a slope-0 fit around the minimum), B = floor/0.664
   (0.664 = √(2 ln 2/π)). A record too short to reach the floor gives σ at its longest τ, so B is
   then an upper bound; ``*_tau_s`` says where the minimum was.
@@ -78,18 +82,46 @@ def allan_deviation(rates: ArrayLike, rate_hz: float, units: str) -> AllanCurve:
     return AllanCurve(taus, deviation, pairs, units)
 
 
-def random_walk_coefficient(taus_s: FloatArray, deviation: FloatArray, pairs: NDArray[np.int64]) -> float:
-    """σ at τ = 1 s of the slope −½ line fitted over the white-noise region (units of σ·√s)."""
-    log_tau, log_sigma = np.log(taus_s), np.log(deviation)
+def _longest_slope_run(log_tau: FloatArray, log_sigma: FloatArray, slope: float) -> tuple[int, int] | None:
+    """[first, last] point indices of the longest run of consecutive segments whose local slope is within
+    tolerance of ``slope`` (the earliest of equally long runs)."""
     slopes = np.diff(log_sigma) / np.diff(log_tau)
-    white = np.abs(slopes + 0.5) <= _WHITE_SLOPE_TOLERANCE
-    # The contiguous white region from the shortest τ: both ends of each accepted segment count.
-    end = int(np.argmin(white)) if not white.all() else white.size
-    count = max(end + 1, 2)
+    inside = np.abs(slopes - slope) <= _WHITE_SLOPE_TOLERANCE
+    best: tuple[int, int] | None = None
+    start = None
+    for k, flag in enumerate([*inside, False]):
+        if flag and start is None:
+            start = k
+        elif not flag and start is not None:
+            if best is None or k - start > best[1] - best[0]:
+                best = (start, k)
+            start = None
+    return best
+
+
+def _line_intercept(taus_s: FloatArray, log_sigma: FloatArray, first: int, last: int, slope: float) -> float:
     # Var(log σ) grows like τ (fewer independent clusters): weight 1/τ.
-    weights = 1.0 / taus_s[:count]
-    intercept = np.sum(weights * (log_sigma[:count] + 0.5 * log_tau[:count])) / np.sum(weights)
-    return float(np.exp(intercept))
+    weights = 1.0 / taus_s[first : last + 1]
+    offsets = log_sigma[first : last + 1] - slope * np.log(taus_s[first : last + 1])
+    return float(np.sum(weights * offsets) / np.sum(weights))
+
+
+def random_walk_coefficient(taus_s: FloatArray, deviation: FloatArray, pairs: NDArray[np.int64]) -> float:
+    """σ at τ = 1 s of the slope −½ line fitted over the white-noise region (units of σ·√s); without
+    any such region, the line through the two shortest τ."""
+    log_tau, log_sigma = np.log(taus_s), np.log(deviation)
+    run = _longest_slope_run(log_tau, log_sigma, -0.5)
+    first, last = run if run is not None else (0, 1)
+    return math.exp(_line_intercept(taus_s, log_sigma, first, last, -0.5))
+
+
+def rate_random_walk_coefficient(taus_s: FloatArray, deviation: FloatArray) -> float:
+    """K (units of σ/√s) of the slope +½ line σ = K·√(τ/3) over the longest rising run, NaN without one."""
+    log_tau, log_sigma = np.log(taus_s), np.log(deviation)
+    run = _longest_slope_run(log_tau, log_sigma, 0.5)
+    if run is None:
+        return math.nan
+    return math.exp(_line_intercept(taus_s, log_sigma, run[0], run[1], 0.5)) * math.sqrt(3.0)
 
 
 def bias_instability(taus_s: FloatArray, deviation: FloatArray) -> tuple[float, float]:
@@ -116,6 +148,7 @@ class NoiseResult:
     gyro_arw_deg_rthr: FloatArray
     gyro_bias_instability_dph: FloatArray
     gyro_bias_instability_tau_s: FloatArray
+    gyro_rate_random_walk_dph_rthr: FloatArray
     accel_vrw_mps_rthr: FloatArray
     accel_bias_instability_ug: FloatArray
     accel_bias_instability_tau_s: FloatArray
@@ -132,6 +165,9 @@ class NoiseResult:
             "gyro_arw_deg_rthr": [float(v) for v in self.gyro_arw_deg_rthr],
             "gyro_bias_instability_dph": [float(v) for v in self.gyro_bias_instability_dph],
             "gyro_bias_instability_tau_s": [float(v) for v in self.gyro_bias_instability_tau_s],
+            "gyro_rate_random_walk_dph_rthr": [
+                float(v) if math.isfinite(v) else None for v in self.gyro_rate_random_walk_dph_rthr
+            ],
             "accel_vrw_mps_rthr": [float(v) for v in self.accel_vrw_mps_rthr],
             "accel_bias_instability_ug": [float(v) for v in self.accel_bias_instability_ug],
             "accel_bias_instability_tau_s": [float(v) for v in self.accel_bias_instability_tau_s],
@@ -162,6 +198,10 @@ def analyse_noise(gyro_dps: ArrayLike, accel_g: ArrayLike, rate_hz: float) -> No
         gyro_arw_deg_rthr=gyro_walk_dph_rts / 60.0,
         gyro_bias_instability_dph=gyro_floor_dph,
         gyro_bias_instability_tau_s=gyro_tau,
+        gyro_rate_random_walk_dph_rthr=np.array(
+            [rate_random_walk_coefficient(gyro_curve.taus_s, gyro_curve.deviation[:, a]) for a in range(3)]
+        )
+        * 60.0,
         accel_vrw_mps_rthr=accel_walk_ug_rts * 1e-6 * G0_MPS2 * 60.0,
         accel_bias_instability_ug=accel_floor_ug,
         accel_bias_instability_tau_s=accel_tau,

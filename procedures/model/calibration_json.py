@@ -211,6 +211,8 @@ class Noise(_Strict):
     gyro_arw_deg_rthr: Vector
     gyro_bias_instability_dph: Vector
     gyro_bias_instability_tau_s: Vector
+    # null where the record shows no slope +½ region.
+    gyro_rate_random_walk_dph_rthr: Vector
     accel_vrw_mps_rthr: Vector
     accel_bias_instability_ug: Vector
     accel_bias_instability_tau_s: Vector

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
+from scipy import signal
 
 from procedures.estimate.earth import G0_MPS2
 from procedures.estimate.noise import allan_deviation, analyse_noise
@@ -58,6 +59,28 @@ def test_white_plus_flicker_recovers_arw_and_bias_instability() -> None:
     assert np.allclose(result.accel_vrw_mps_rthr, vrw, rtol=0.04)
     assert np.allclose(result.accel_bias_instability_ug, bias_instability_ug, rtol=0.3)
     assert np.all(result.gyro_bias_instability_tau_s > 10.0)
+
+
+def test_filtered_output_reads_arw_where_the_slope_is_minus_half_and_rate_random_walk_where_plus_half() -> (
+    None
+):
+    """A 2 Hz first-order filter flattens σ(τ) below ~0.5 s, so the −½ line starts later on the curve; a
+    rate random walk of 30 °/h/√h rises at +½ beyond a few hundred seconds."""
+    rng = np.random.default_rng(23)
+    rate_hz, n = 20.0, 144_000  # 2 h
+    arw_deg_rthr, rrw_dph_rthr = 0.05, 30.0
+    white = _white(rng, n, rate_hz, arw_deg_rthr * 60.0)
+    alpha = 1.0 - np.exp(-2.0 * np.pi * 2.0 / rate_hz)
+    filtered = signal.lfilter([alpha], [1.0, alpha - 1.0], white, axis=0)
+    walk = np.cumsum(rng.normal(0.0, rrw_dph_rthr / 60.0 / np.sqrt(rate_hz), (n, 3)), axis=0)
+    gyro_dph = filtered + walk
+    accel_g = _white(rng, n, rate_hz, 0.02 / 60.0 / G0_MPS2)
+    result = analyse_noise(gyro_dph / 3600.0, accel_g, rate_hz)
+    assert np.allclose(result.gyro_arw_deg_rthr, arw_deg_rthr, rtol=0.1)
+    assert np.allclose(result.gyro_rate_random_walk_dph_rthr, rrw_dph_rthr, rtol=0.35)
+    white_only = analyse_noise(white / 3600.0, accel_g, rate_hz)
+    assert np.all(np.isnan(white_only.gyro_rate_random_walk_dph_rthr))
+    assert white_only.to_json()["gyro_rate_random_walk_dph_rthr"] == [None, None, None]
 
 
 def test_short_or_malformed_records_are_rejected() -> None:

@@ -38,6 +38,7 @@ NOISE = {
     "gyro_arw_deg_rthr": [0.02, 0.021, 0.019],
     "gyro_bias_instability_dph": [0.05, 0.06, 0.04],
     "gyro_bias_instability_tau_s": [100.0, 120.0, 90.0],
+    "gyro_rate_random_walk_dph_rthr": [0.01, None, 0.02],
     "accel_vrw_mps_rthr": [0.01, 0.01, 0.01],
     "accel_bias_instability_ug": [5.0, 6.0, 4.0],
     "accel_bias_instability_tau_s": [60.0, 80.0, 70.0],

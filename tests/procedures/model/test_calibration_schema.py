@@ -23,6 +23,7 @@ NOISE = {
             "gyro_arw_deg_rthr",
             "gyro_bias_instability_dph",
             "gyro_bias_instability_tau_s",
+            "gyro_rate_random_walk_dph_rthr",
             "accel_vrw_mps_rthr",
             "accel_bias_instability_ug",
             "accel_bias_instability_tau_s",
