@@ -165,8 +165,7 @@ def _rate_window(segment: Segment, settings: WindowSettings) -> SegmentMean:
         )
     end_angle = start_angle + 360.0 * revolutions
     end_s = float(np.interp(end_angle, run_angle, run_t))
-    measured_rate_dps = direction * (end_angle - start_angle) / (end_s - start_s)
-    rate_var = _rate_variance(table, first, last, start_s, end_s, t_table_s, measured_rate_dps)
+    measured_rate_dps, rate_var = _rate_fit(record.segment_id, table, first, last, start_s, end_s, t_table_s)
 
     imu = segment.imu
     t_imu_s = (imu.t_ns - record.start_ns) / _NS_PER_S
@@ -219,25 +218,29 @@ def _rate_window(segment: Segment, settings: WindowSettings) -> SegmentMean:
     )
 
 
-def _rate_variance(
+def _rate_fit(
+    segment_id: str,
     table: TableArrays,
     first: int,
     last: int,
     start_s: float,
     end_s: float,
     t_table_s: NDArray[np.float64],
-    rate_dps: float,
-) -> float:
-    """Variance of the window's rate from its two end times, each read from table states whose times are
-    known to ±h (host-timed: the reading happened somewhere in its round trip, σ = h/√3 for a uniform
-    spread); the angles are exact, so an end time off by δ is a rate off by rate·δ/T."""
-    bounds_s = table.t_uncertainty_ns[first : last + 1] / _NS_PER_S
-    if not np.any(bounds_s):
-        return 0.0
-    run_t = t_table_s[first : last + 1]
-    start_var = float(np.interp(start_s, run_t, bounds_s)) ** 2 / 3.0
-    end_var = float(np.interp(end_s, run_t, bounds_s)) ** 2 / 3.0
-    return rate_dps**2 * (start_var + end_var) / (end_s - start_s) ** 2
+) -> tuple[float, float]:
+    """The window's rate by least squares of table angle against time over every poll in the window, and
+    its variance from the polls' time bounds: a host-timed reading happened somewhere in its round trip
+    (±h, σ = h/√3 for a uniform spread) and the angles are exact, so a time off by δ is an angle off by
+    rate·δ. Many polls average the timing errors that two end points alone would keep."""
+    run = slice(first, last + 1)
+    t = t_table_s[run]
+    inside = (t >= start_s) & (t <= end_s)
+    if np.count_nonzero(inside) < 3:
+        raise WindowError(f"segment {segment_id}: fewer than 3 table states in the window")
+    centred = t[inside] - float(np.mean(t[inside]))
+    weights = centred / float(centred @ centred)
+    rate_dps = float(weights @ table.angle_deg[run][inside])
+    time_var_s2 = (table.t_uncertainty_ns[run][inside] / _NS_PER_S) ** 2 / 3.0
+    return rate_dps, rate_dps**2 * float(weights**2 @ time_var_s2)
 
 
 def _static_window(segment: Segment, settings: WindowSettings) -> SegmentMean:

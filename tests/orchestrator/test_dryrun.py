@@ -28,8 +28,8 @@ pytestmark = pytest.mark.slow
 # its own noise (issue 13), with the software version and the procedure file's
 # sha256 blanked: a renovation must leave every other byte as it was.
 CALIBRATION_DIGEST = {
-    "quick": "232e34bdde2f74c80ce1e8723f778c1291f502b1c5a10e5b410539db8e1bcce1",
-    "full_temperature_tripartite": "096926e757dc1381ab908caa66bad842879999018cd85ad9eded1800531054f5",
+    "quick": "a5b6bb5c02dea9829854dcc058907a6451af3938608d824cd1c49b76e602a786",
+    "full_temperature_tripartite": "6d637ef12fb8688f929ac9511bee506a82df4ad00c766bee5a072490f92d06f6",
 }
 
 

@@ -214,5 +214,8 @@ def test_host_timed_table_readings_give_the_window_rate_an_honest_variance() -> 
         mean = segment_mean(dataclasses.replace(segment, table=table), WindowSettings())
         assert mean.rate_var > 0.0
         z.append((mean.rate_dps - 50.0) / math.sqrt(mean.rate_var))
+        # Least squares over every poll, not the window's two end times alone.
+        two_ends_sigma = 50.0 * math.sqrt(2.0 * (half_rtt_ns / 1e9) ** 2 / 3.0) / mean.duration_s
+        assert math.sqrt(mean.rate_var) < 0.3 * two_ends_sigma
     assert abs(float(np.mean(z))) < 0.15
     assert 0.85 < float(np.std(z)) < 1.15
