@@ -2,7 +2,7 @@
 
 Bias instability (flicker noise, Allan floor 0.664·B) is approximated by a bank of first-order
 Gauss–Markov processes of equal variance with correlation times log-spaced by √10 over a band (default
-2 s … 20 000 s). Its slow members hardly change over a point: they act as a common offset on every segment
+2 s … 200 000 s). Its slow members hardly change over a point: they act as a common offset on every segment
 mean, which is why they cannot be treated as independent per-segment noise (the bias σ would be too
 small by several times). The per-process variance is set so that the bank's Allan deviation, flat within a
 few per cent inside the band, has the geometric mean 0.664·B there.

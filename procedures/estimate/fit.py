@@ -84,8 +84,9 @@ class FitOptions:
     earth_rate_tolerance_rel: float = 0.01
     pose_tolerance_deg: float = 10.0
     temperature_span_limit_c: float = 1.0
-    # Correlation-time band of the bias-instability model (procedures.estimate.drift).
-    bias_instability_band_s: tuple[float, float] = (2.0, 2.0e4)
+    # Correlation-time band of the bias-instability model (procedures.estimate.drift): beyond a campaign's
+    # length, since a 1/f bias keeps its power at periods longer than any record (docs/fitter.md, §2).
+    bias_instability_band_s: tuple[float, float] = (2.0, 2.0e5)
     # What the model itself resolves (docs/fitter.md, §5: the table tilt's second-order terms): added to
     # every window mean's variance, so noise-free data do not fail the χ² checks on that residue.
     model_resolution_dph: float = 1e-3

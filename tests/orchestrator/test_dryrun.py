@@ -28,8 +28,8 @@ pytestmark = pytest.mark.slow
 # its own noise (issue 13), with the software version and the procedure file's
 # sha256 blanked: a renovation must leave every other byte as it was.
 CALIBRATION_DIGEST = {
-    "quick": "a5b6bb5c02dea9829854dcc058907a6451af3938608d824cd1c49b76e602a786",
-    "full_temperature_tripartite": "6d637ef12fb8688f929ac9511bee506a82df4ad00c766bee5a072490f92d06f6",
+    "quick": "b6edeee83cd4f4a603511eb13e7d9d71164cf3f3f7a544080ddf1908dfeb06bf",
+    "full_temperature_tripartite": "13aff75328f331c5a4f8d9c9945a06bed2226648ffc09e7bee2045e12032267c",
 }
 
 
