@@ -16,6 +16,7 @@ from orchestrator.report.format import (
     fixed,
     hours_since,
     iso_time,
+    significant,
 )
 from orchestrator.report.load import ReportData, load_campaign
 from orchestrator.report.plots import Plot, allan_plot, draw_model_plots, timeline_plot
@@ -38,6 +39,38 @@ from orchestrator.report.timeline import event_text, stops_of, timeline_start_ns
 from procedures.model.tempmodel import TemperatureModel
 
 TEMPLATE_NAME = "report.html.j2"
+
+
+_NOISE_SOURCES = {
+    "measured": "measured",
+    "prior": "the configured prior, which the data agree with",
+    "prior_unverified": "the configured prior, used unverified (the data cannot tell it from 0)",
+    "measured_prior_rejected": "measured: the data reject the configured prior {prior}",
+    "unmeasured": "not measured (no residual degree of freedom)",
+}
+
+
+def noise_line(noise: dict[str, Any] | None) -> str | None:
+    """The noise a point's fit used (calibration.json's point ``noise``), in one sentence."""
+    if not noise:
+        return None
+    parts = []
+    for sensor, label, density, density_unit, instability, unit in (
+        ("gyro", "gyro", "arw_deg_rthr", "°/√h", "bias_instability_dph", "°/h"),
+        ("accel", "accelerometer", "vrw_mps_rthr", "m/s/√h", "bias_instability_ug", "µg"),
+    ):
+        info = noise[sensor]
+
+        def values(key: str, info: dict[str, Any] = info) -> str:
+            return "[" + ", ".join(significant(v, 3) for v in info[key]) + "]"
+
+        source = _NOISE_SOURCES[info["source"]].format(prior=info[f"{instability}_prior"])
+        parts.append(
+            f"{label} white {values(density)} {density_unit}, bias instability {values(instability)} {unit} "
+            f"({source}; REML {values(instability + '_measured')}, 97.5 % bound "
+            f"{values(instability + '_upper')})"
+        )
+    return "Noise used: " + "; ".join(parts) + "."
 
 
 def build_context(data: ReportData) -> dict[str, Any]:
@@ -74,6 +107,7 @@ def build_context(data: ReportData) -> dict[str, Any]:
                 "validation": bool(point.get("validation")),
                 "passed": (point.get("quality") or {}).get("pass"),
                 "unobservable": list(point.get("unobservable") or []),
+                "noise": noise_line(point.get("noise")),
                 "rows": rows,
                 "groups": [
                     ("Gyro", [r for r in rows if r.family.startswith("gyro.")]),

@@ -18,6 +18,7 @@ from orchestrator.journal import Event
 from orchestrator.report import render_report, write_report
 from orchestrator.report.format import FAMILY_TITLES
 from orchestrator.report.load import Series
+from orchestrator.report.page import noise_line
 from orchestrator.report.plots import thin, truth_curve
 from orchestrator.report.timeline import campaign_stops
 from procedures.coefficients import MODELLED_FAMILIES
@@ -254,6 +255,7 @@ def test_noise_terms_and_allan_curves(page: tuple[str, _Page]) -> None:
     html, parsed = page
     assert "plot-allan" in parsed.images and "noise-table" in parsed.ids
     assert "Gyro angle random walk" in html and "no long static record" not in html
+    assert "Gyro rate random walk" in html
 
 
 def test_data_integrity_counts_every_segment(
@@ -369,3 +371,26 @@ def test_thinning_keeps_extremes_and_breaks_at_gaps() -> None:
 
 def test_family_titles_cover_every_reported_family() -> None:
     assert set(MODELLED_FAMILIES) <= set(FAMILY_TITLES)
+
+
+def test_a_points_noise_is_one_sentence_that_names_a_rejected_prior() -> None:
+    def sensor(density: str, instability: str, source: str, prior: float | None) -> dict[str, Any]:
+        return {
+            density: [0.02, 0.021, 0.019],
+            instability: [0.5, 0.5, 0.5],
+            f"{instability}_measured": [0.45, 0.45, 0.45],
+            f"{instability}_upper": [0.8, 0.8, 0.8],
+            f"{instability}_prior": prior,
+            "source": source,
+            "axes_pooled": True,
+        }
+
+    line = noise_line(
+        {
+            "gyro": sensor("arw_deg_rthr", "bias_instability_dph", "measured_prior_rejected", 0.1),
+            "accel": sensor("vrw_mps_rthr", "bias_instability_ug", "measured", None),
+        }
+    )
+    assert line is not None and line.startswith("Noise used: gyro white [0.0200, 0.0210, 0.0190] °/√h")
+    assert "the data reject the configured prior 0.1" in line
+    assert noise_line(None) is None
