@@ -38,7 +38,7 @@ import yaml  # noqa: E402
 from bench.common import Result, print_results  # noqa: E402
 from procedures.estimate.drift import window_mean_covariance  # noqa: E402
 from procedures.estimate.earth import body_to_table, vertical_earth_rate_dps  # noqa: E402
-from procedures.estimate.fit import PointResult, fit_point  # noqa: E402
+from procedures.estimate.fit import FitOptions, PointResult, fit_point  # noqa: E402
 from procedures.estimate.windows import SegmentMean  # noqa: E402
 from procedures.measure.schema import Procedure, builtin_procedure_path, load_procedure  # noqa: E402
 from procedures.model.calibration import assemble_calibration  # noqa: E402
@@ -116,7 +116,7 @@ def noise_limit(
     reference_ns = min(m.window_start_ns for m in means)
     start = np.array([(m.window_start_ns - reference_ns) / 1e9 for m in means])
     end = np.array([(m.window_end_ns - reference_ns) / 1e9 for m in means])
-    drift = window_mean_covariance(start, end, (2.0, 2.0e4)) * (gyro_b / 3600.0) ** 2
+    drift = window_mean_covariance(start, end, FitOptions().bias_instability_band_s) * (gyro_b / 3600.0) ** 2
     white = np.diag([(arw / 60.0) ** 2 * rate_hz * m.mean_factor[0] for m in means])
     inverse = np.linalg.inv(white + drift)
     bias, scale = np.empty(3), np.empty(3)
