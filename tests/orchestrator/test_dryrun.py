@@ -24,12 +24,12 @@ from tests.orchestrator.truth_scores import assert_within, campaign_z_scores
 
 pytestmark = pytest.mark.slow
 
-# sha256 of the calibration.json of `fogcal dry-run [--procedure quick]` (seed 1) since the simulator's
-# bias instability became flicker noise (issue 13), with the software version and the procedure file's
+# sha256 of the calibration.json of `fogcal dry-run [--procedure quick]` (seed 1) since the fitter measures
+# its own noise (issue 13), with the software version and the procedure file's
 # sha256 blanked: a renovation must leave every other byte as it was.
 CALIBRATION_DIGEST = {
-    "quick": "dd06a5752c76435629c73f20f55a52ae1aa269360afddd7b2c594b5462108ffb",
-    "full_temperature_tripartite": "53ba1419d769961e8828a6b7ad3063dbfe0b232b6ecec2570427f78126521279",
+    "quick": "d861674afcf02684a5fa013503ac5b620a7c80542ad324d402ac3aa986382377",
+    "full_temperature_tripartite": "ca5c44f39bc281d6cbd66cb489ddc6f5fbaaaaaf53356cb403f7ea3d62d4f8bb",
 }
 
 
