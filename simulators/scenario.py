@@ -13,7 +13,14 @@ from dataclasses import dataclass, field, replace
 
 import numpy as np
 
-from procedures.estimate.segment import ImuArrays, Segment, SegmentRecord, StationInfo, TableArrays
+from procedures.estimate.segment import (
+    ImuArrays,
+    Segment,
+    SegmentRecord,
+    StationInfo,
+    TableArrays,
+    TraceArrays,
+)
 from simulators.world import World
 
 _NS = 1_000_000_000
@@ -40,6 +47,10 @@ class ScenarioPlan:
     poll_hz: float = 10.0
     # Recorded past the last needed revolution, as a recorder stops a little after the table's report.
     record_margin_s: float = 0.5
+    # The one-second traces the engine records: each re-stabilisation after a flip (a ``settle`` segment)
+    # and the last ``soak_trace_s`` of the soak (a ``soak`` segment). Off by default: they cost samples.
+    traces: bool = False
+    soak_trace_s: float = 1800.0
 
     def poses(self, point_index: int) -> list[str]:
         """The point's poses; every other point in reverse, so the fixture carries over between points."""
@@ -82,13 +93,20 @@ class Scenario:
         """Soak at ``setpoint_c``, then measure every pose of the plan."""
         world, plan = self.world, self.plan
         world.set_chamber_setpoint(self.now_ns, setpoint_c)
+        soak_start_ns = self.now_ns
         self.now_ns += round(plan.soak_s * _NS)
         point = PointData(index, setpoint_c, start_ns=self.now_ns)
+        if plan.traces:
+            tail_ns = max(soak_start_ns, self.now_ns - round(plan.soak_trace_s * _NS))
+            point.segments.append(self._trace_segment(index, setpoint_c, "soak", self._pose, tail_ns))
         for pose in plan.poses(index):
             if pose != self._pose:
+                flip_ns = self.now_ns
                 world.set_pose(self.now_ns, pose)
                 self._pose = pose
                 self.now_ns += round(plan.restabilise_s * _NS)
+                if plan.traces:
+                    point.segments.append(self._trace_segment(index, setpoint_c, "settle", pose, flip_ns))
             if pose in plan.rate_poses:
                 for rate in plan.rates_dps:
                     for k, sign in enumerate(_ABBA):
@@ -148,6 +166,35 @@ class Scenario:
         )
         self.now_ns = record.end_ns
         return Segment(record, imu, table_arrays)
+
+    def _trace_segment(self, index: int, setpoint_c: float, kind: str, pose: str, start_ns: int) -> Segment:
+        """One-second means of the world's samples from ``start_ns`` to now, as the engine bins them."""
+        world = self.world
+        n0 = world.sample_count_until(start_ns - 1)
+        n1 = world.sample_count_until(self.now_ns)
+        samples = world.imu_samples(n0, n1)
+        seconds = samples.t_ns // _NS
+        firsts = np.flatnonzero(np.r_[True, np.diff(seconds) > 0])
+        counts = np.diff(np.r_[firsts, seconds.size])
+        trace = TraceArrays(
+            seconds[firsts] * _NS,
+            np.add.reduceat(samples.gyro_dps, firsts, axis=0) / counts[:, None],
+            np.add.reduceat(samples.accel_g, firsts, axis=0) / counts[:, None],
+            np.add.reduceat(samples.temperature_c, firsts) / counts,
+            counts.astype(np.int64),
+        ).window(start_ns, self.now_ns)
+        record = SegmentRecord(
+            segment_id=f"p{index}/{pose}/{kind}" if kind == "settle" else f"p{index}/soak",
+            point=index,
+            setpoint_c=setpoint_c,
+            pose=pose,
+            kind=kind,
+            commanded_rate_dps=0.0,
+            azimuth_deg=None,
+            start_ns=start_ns,
+            end_ns=self.now_ns,
+        )
+        return Segment(record, ImuArrays(), TableArrays(), trace)
 
     def _rate_segment(self, index: int, setpoint_c: float, pose: str, rate_dps: float, k: int) -> Segment:
         plan = self.plan

@@ -37,6 +37,7 @@ from procedures.estimate.earth import (
     vertical_earth_rate_dps,
 )
 from procedures.estimate.segment import Segment, StationInfo
+from procedures.estimate.thermal_rate import ThermalRate, ThermalRateSettings, thermal_rate_for_point
 from procedures.estimate.windows import SegmentMean, WindowError, WindowSettings, segment_mean
 
 FloatArray = NDArray[np.float64]
@@ -73,6 +74,7 @@ class FitOptions:
     temperature_span_limit_c: float = 1.0
     # Correlation-time band of the bias-instability model (procedures.estimate.drift).
     bias_instability_band_s: tuple[float, float] = (2.0, 2.0e4)
+    thermal_rate: ThermalRateSettings = field(default_factory=ThermalRateSettings)
 
 
 @dataclass(frozen=True)
@@ -143,6 +145,7 @@ class PointResult:
     checks: dict[str, QualityCheck]
     findings: tuple[str, ...] = ()
     segment_means: tuple[SegmentMean, ...] = field(default=(), repr=False)
+    thermal_rate: ThermalRate | None = None
 
     @property
     def passed(self) -> bool:
@@ -167,6 +170,7 @@ class PointResult:
                 "checks": {name: check.to_json() for name, check in self.checks.items()},
                 "pass": self.passed,
             },
+            "thermal_rate": None if self.thermal_rate is None else self.thermal_rate.to_json(),
         }
 
 
@@ -305,13 +309,18 @@ class _GyroFit:
     dof: int
 
 
-def _fit_gyro(rate_means: Sequence[SegmentMean], station: StationInfo, options: FitOptions) -> _GyroFit:
+def _fit_gyro(
+    rate_means: Sequence[SegmentMean], station: StationInfo, options: FitOptions, thermal: ThermalRate
+) -> _GyroFit:
     vertical_dps = vertical_earth_rate_dps(station.latitude_deg)
     n = len(rate_means)
     inputs = np.array([_input_body(m.record.pose, m.rate_dps + vertical_dps) for m in rate_means]).reshape(
         -1, 3
     )
     observed = np.array([m.gyro_dps for m in rate_means]).reshape(-1, 3)
+    # Thermal-rate hook (procedures.estimate.thermal_rate): each window corrected by −c·Ṫ, c's σ added below.
+    temperature_rates = np.array([thermal.window_rates_c_per_min[m.record.segment_id] for m in rate_means])
+    observed = observed - thermal.offset_dps(temperature_rates)
     white = np.array([m.gyro_var for m in rate_means]).reshape(-1, 3)
     # The measured table rate is the regressor; its error enters each axis as the table axis's share of it.
     if any(m.rate_var for m in rate_means):
@@ -340,7 +349,8 @@ def _fit_gyro(rate_means: Sequence[SegmentMean], station: StationInfo, options: 
                 on = u[:, axis]
                 columns += [np.abs(on), on * np.abs(on) / 100.0]
             design = np.column_stack(columns)
-            solutions.append(_solve_gls(design, observed[:, axis], np.diag(white[:, axis]) + drift))
+            noise = np.diag(white[:, axis]) + drift + thermal.covariance_dps2(temperature_rates, axis)
+            solutions.append(_solve_gls(design, observed[:, axis], noise))
         for i in range(3):
             for j in range(3):
                 if j != i:
@@ -553,7 +563,8 @@ def fit_point(
     validation: bool = False,
     options: FitOptions = FitOptions(),
 ) -> PointResult:
-    """Fit one temperature point from its ``rate`` and ``static`` segments (other kinds are ignored)."""
+    """Fit one temperature point from its ``rate`` and ``static`` segments; the traces of its ``soak`` and
+    ``settle`` segments give the thermal-rate coefficient (procedures.estimate.thermal_rate)."""
     settings = options.windows
     means: list[SegmentMean] = []
     findings: list[str] = []
@@ -574,7 +585,15 @@ def fit_point(
     static_means = [m for m in means if m.record.kind == "static"]
     gravity_g = station.gravity_mps2 / G0_MPS2
 
-    gyro = _fit_gyro(rate_means, station, options)
+    thermal = thermal_rate_for_point(
+        segments,
+        means,
+        bias_instability_dph=options.gyro_bias_instability_dph,
+        bias_instability_band_s=options.bias_instability_band_s,
+        settings=options.thermal_rate,
+    )
+    findings += thermal.findings()
+    gyro = _fit_gyro(rate_means, station, options, thermal)
     accel = _fit_accel(static_means, gravity_g, options)
     lever = _fit_lever_arm(rate_means, static_means, accel, gravity_g, options)
 
@@ -644,4 +663,5 @@ def fit_point(
         checks=checks,
         findings=tuple(findings),
         segment_means=tuple(means),
+        thermal_rate=thermal,
     )

@@ -15,6 +15,7 @@ from numpy.typing import NDArray
 
 SegmentKind = Literal["rate", "static", "soak", "settle"]
 SEGMENT_KINDS: tuple[str, ...] = ("rate", "static", "soak", "settle")
+NS_PER_S = 1_000_000_000
 
 
 @dataclass(frozen=True)
@@ -155,9 +156,40 @@ class TableArrays:
 
 
 @dataclass
+class TraceArrays:
+    """One-second means of the IMU stream (``/imu/trace``, soaks and waits) in time order: ``t_ns`` the
+    start of each second (int64), ``gyro_dps``/``accel_g`` N×3, ``temperature_c``, ``n`` samples per mean."""
+
+    t_ns: NDArray[np.int64] = field(default_factory=lambda: _empty((0,), np.int64))
+    gyro_dps: NDArray[np.float64] = field(default_factory=lambda: _empty((0, 3), np.float64))
+    accel_g: NDArray[np.float64] = field(default_factory=lambda: _empty((0, 3), np.float64))
+    temperature_c: NDArray[np.float64] = field(default_factory=lambda: _empty((0,), np.float64))
+    n: NDArray[np.int64] = field(default_factory=lambda: _empty((0,), np.int64))
+
+    def __len__(self) -> int:
+        return int(self.t_ns.shape[0])
+
+    def window(self, start_ns: int, end_ns: int) -> TraceArrays:
+        """The seconds wholly inside ``[start_ns, end_ns]``.
+
+        A recording's first and last seconds are partial and belong to no segment: the engine bins the
+        stream per recording, and a second cut by a segment boundary would otherwise be claimed by both.
+        """
+        inside = (self.t_ns >= start_ns) & (self.t_ns + NS_PER_S <= end_ns)
+        return TraceArrays(
+            self.t_ns[inside],
+            self.gyro_dps[inside],
+            self.accel_g[inside],
+            self.temperature_c[inside],
+            self.n[inside],
+        )
+
+
+@dataclass
 class Segment:
-    """One segment as the fitter sees it."""
+    """One segment as the fitter sees it; a soak or settle segment has its one-second ``trace`` only."""
 
     record: SegmentRecord
     imu: ImuArrays
     table: TableArrays
+    trace: TraceArrays = field(default_factory=TraceArrays)

@@ -95,6 +95,17 @@ class Quality(_Strict):
     passed: bool = Field(alias="pass")
 
 
+class ThermalRateJson(_Strict):
+    """The windows' IMU temperature rates and the gyro thermal-rate coefficient (docs/fitter.md)."""
+
+    window_rates_c_per_min: dict[str, float]
+    coefficient_dph_per_cpm: Vector
+    sigma_dph_per_cpm: Vector
+    applied_dph_per_cpm: Vector
+    applied_sigma_dph_per_cpm: Vector
+    blocks: int
+
+
 class Point(_Strict):
     """One temperature point."""
 
@@ -109,6 +120,8 @@ class Point(_Strict):
     expanded_uncertainty_k2: ExpandedUncertainty
     unobservable: list[str]
     quality: Quality
+    # Absent in files written before the thermal-rate estimator.
+    thermal_rate: ThermalRateJson | None = None
 
 
 class PerMethod(_Strict, Generic[Element]):
