@@ -47,7 +47,15 @@ from orchestrator.view import View
 from procedures.estimate.earth import pose_from_up
 from procedures.estimate.fit import fit_point
 from procedures.estimate.noise import noise_from_segments
-from procedures.estimate.segment import Segment, SegmentRecord, StationInfo
+from procedures.estimate.segment import (
+    TRACE_KINDS,
+    ImuArrays,
+    Segment,
+    SegmentRecord,
+    StationInfo,
+    TableArrays,
+    TraceArrays,
+)
 from procedures.measure.plan import Step
 from procedures.measure.schema import Procedure
 from procedures.model.calibration import assemble_calibration
@@ -199,6 +207,8 @@ class _Recording:
     full_rate: bool
     traces: _TraceBins = field(default_factory=_TraceBins)
     soak: SoakMonitor | None = None
+    # The one-second means of a soak or settle, kept for the point's thermal-rate estimate.
+    trace_rows: list[tuple[int, np.ndarray, np.ndarray, float, int]] = field(default_factory=list)
     frames0: int = 0
     rejected0: int = 0
     lost0: int = 0
@@ -251,6 +261,7 @@ class Engine:
         self._recorder: RecorderProcess | None = None
         self._recent: deque[ImuBlock] = deque(maxlen=64)
         self._segments: dict[str, Segment] = {}
+        self._traces: dict[str, Segment] = {}
         self._fault: CampaignStopped | None = None
         self._wake = asyncio.Event()
         self._stop_requested: str | None = None
@@ -290,6 +301,8 @@ class Engine:
                 rec.writer.write_imu(block)
             for t_ns, gyro, accel, temp_c, n in rec.traces.add(block):
                 rec.writer.write_trace(t_ns, gyro, accel, temp_c, n)
+                if not rec.full_rate:
+                    rec.trace_rows.append((t_ns, gyro, accel, temp_c, n))
                 if rec.soak is not None:
                     rec.soak.add_imu_temperature(t_ns, temp_c)
         except RecorderError as exc:
@@ -522,6 +535,8 @@ class Engine:
         self._recording = None
         if rec.full_rate:
             self._segments[record.segment_id] = rec.writer.collected_segment()
+        elif record.kind in TRACE_KINDS and record.point >= 0:
+            self._traces[record.segment_id] = Segment(record, ImuArrays(), TableArrays(), _trace(rec, record))
         return record, path
 
     def _abandon(self, rec: _Recording | None) -> None:
@@ -995,8 +1010,10 @@ class Engine:
             # Resumed: the earlier segments of this point come from their files.
             _, _, segments = read_campaign_segments(self.data_dir)
             for seg in segments:
-                self._segments.setdefault(seg.record.segment_id, seg)
-        return [self._segments[s.id] for s in steps if s.id in self._segments]
+                kept = self._traces if seg.record.kind in TRACE_KINDS else self._segments
+                kept.setdefault(seg.record.segment_id, seg)
+        traces = [t for t in self._traces.values() if t.record.point == point]
+        return [self._segments[s.id] for s in steps if s.id in self._segments] + traces
 
     async def _fit(self, step: Step) -> None:
         assert step.point is not None
@@ -1021,6 +1038,8 @@ class Engine:
         self.view.point(point)
         for seg_id in [s.id for s in self.plan if s.point == step.point and s.kind != "noise"]:
             self._segments.pop(seg_id, None)
+        for seg_id in [i for i, t in self._traces.items() if t.record.point == step.point]:
+            del self._traces[seg_id]
 
     def _model(self, step: Step) -> None:
         self.journal.mark_running(step.id, self.clock.now_ns())
@@ -1097,6 +1116,18 @@ class Engine:
         with contextlib.suppress(Exception):
             self.journal.log_event(self.clock.now_ns(), kind, {"message": reason})
             self.journal.advance_clock(self.clock.now_ns())
+
+
+def _trace(rec: _Recording, record: SegmentRecord) -> TraceArrays:
+    """The recording's one-second means as a reader of its file sees them (the seconds wholly inside)."""
+    rows = rec.trace_rows
+    return TraceArrays(
+        np.array([r[0] for r in rows], dtype=np.int64),
+        np.array([r[1] for r in rows], dtype=np.float64).reshape(-1, 3),
+        np.array([r[2] for r in rows], dtype=np.float64).reshape(-1, 3),
+        np.array([r[3] for r in rows], dtype=np.float64),
+        np.array([r[4] for r in rows], dtype=np.int64),
+    ).window(record.start_ns, record.end_ns)
 
 
 def look_before_end_s(look_s: float, remaining_s: float, tails_s: Sequence[float]) -> float:

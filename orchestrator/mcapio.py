@@ -29,7 +29,15 @@ from drivers.errors import BadInput
 from orchestrator.campaign_dir import SEGMENT_SUFFIX
 from orchestrator.mcapwriter import McapWriter
 from orchestrator.recorder import RAW_MESSAGE_ENCODING, table_window
-from procedures.estimate.segment import ImuArrays, Segment, SegmentRecord, StationInfo, TableArrays
+from procedures.estimate.segment import (
+    TRACE_KINDS,
+    ImuArrays,
+    Segment,
+    SegmentRecord,
+    StationInfo,
+    TableArrays,
+    TraceArrays,
+)
 
 
 class McapReadError(BadInput):
@@ -145,6 +153,49 @@ class _ImuCollector:
         )
 
 
+class _TraceCollector:
+    """Gathers ``/imu/trace`` one-second means; ``null`` (a missing value) reads as NaN."""
+
+    def __init__(self) -> None:
+        self.t_ns = array("q")
+        self.gyro = array("d")
+        self.accel = array("d")
+        self.temperature = array("d")
+        self.n = array("q")
+
+    def add(self, path: Path, log_time: int, obj: Any) -> None:
+        try:
+            gyro, accel = obj["gyro_dps"], obj["accel_g"]
+            if len(gyro) != 3 or len(accel) != 3:
+                raise ValueError("gyro_dps and accel_g must be [x, y, z]")
+            values = [_float_or_nan(v) for v in (*gyro, *accel, obj["temperature_c"])]
+            n = int(obj["n"])
+        except (KeyError, TypeError, ValueError, OverflowError) as error:
+            where = f"{path}: /imu/trace at log_time {log_time}"
+            raise McapReadError(f"{where}: missing or bad field ({type(error).__name__}: {error})") from error
+        self.t_ns.append(log_time)
+        self.gyro.extend(values[:3])
+        self.accel.extend(values[3:6])
+        self.temperature.append(values[6])
+        self.n.append(n)
+
+    def arrays(self) -> TraceArrays:
+        t_ns = np.frombuffer(self.t_ns, dtype=np.int64)
+        n = np.frombuffer(self.n, dtype=np.int64)
+        # Time order; a second stored twice keeps its fuller mean.
+        order = np.lexsort((-n, t_ns))
+        keep = np.ones(order.size, dtype=bool)
+        keep[1:] = t_ns[order][1:] != t_ns[order][:-1]
+        selected = order[keep]
+        return TraceArrays(
+            t_ns[selected],
+            np.frombuffer(self.gyro, dtype=np.float64).reshape(-1, 3)[selected],
+            np.frombuffer(self.accel, dtype=np.float64).reshape(-1, 3)[selected],
+            np.frombuffer(self.temperature, dtype=np.float64)[selected],
+            n[selected],
+        )
+
+
 def _sorted_unique(imu: ImuArrays) -> ImuArrays:
     """Time order; a sample stored twice (same time and sequence number) is kept once."""
     order = np.lexsort((imu.seq, imu.t_ns))
@@ -184,6 +235,7 @@ def read_campaign_segments(
     name (``station``, ``procedure``, …; the files must agree) and the segments.
     """
     imu = _ImuCollector()
+    traces = _TraceCollector()
     table_t_ns = array("q")
     table_angle_deg = array("d")
     table_rate_dps = array("d")
@@ -205,11 +257,13 @@ def read_campaign_segments(
                     metadata[record.name] = dict(record.metadata)
                     metadata_source[record.name] = path
                 for _schema, channel, message in reader.iter_messages(
-                    topics=["/imu", "/table/state", "/campaign/segment"], log_time_order=False
+                    topics=["/imu", "/imu/trace", "/table/state", "/campaign/segment"], log_time_order=False
                 ):
                     obj = _decode(path, channel, message)
                     if channel.topic == "/imu":
                         imu.add(path, message.log_time, obj)
+                    elif channel.topic == "/imu/trace":
+                        traces.add(path, message.log_time, obj)
                     elif channel.topic == "/table/state":
                         try:
                             angle_deg = _float_or_nan(obj["angle_deg"])
@@ -239,8 +293,15 @@ def read_campaign_segments(
         np.frombuffer(table_t_uncertainty_ns, dtype=np.int64),
     )
     ordered = sorted((record for record, _path in records.values()), key=lambda r: (r.start_ns, r.segment_id))
+    trace = traces.arrays()
     segments = [
-        Segment(record, samples.window(record.start_ns, record.end_ns), table_window(table, record))
+        Segment(
+            record,
+            samples.window(record.start_ns, record.end_ns),
+            table_window(table, record),
+            # Soaks and waits are recorded as one-second means only (docs/mcap-format.md).
+            trace.window(record.start_ns, record.end_ns) if record.kind in TRACE_KINDS else TraceArrays(),
+        )
         for record in ordered
     ]
     return station, metadata, segments

@@ -44,7 +44,7 @@ from orchestrator.mcapwriter import McapWriter
 from orchestrator.outcome import Outcome
 from procedures.estimate.fit import FitError, fit_point
 from procedures.estimate.noise import noise_from_segments
-from procedures.estimate.segment import Segment
+from procedures.estimate.segment import TRACE_KINDS, Segment
 from procedures.measure.plan import build_plan
 from procedures.measure.schema import Procedure
 from procedures.model.calibration import assemble_calibration
@@ -90,9 +90,13 @@ def _points(segments: Sequence[Segment]) -> dict[int, list[Segment]]:
     for segment in segments:
         # The long static record (Allan deviation) is not one of the point's fitted segments.
         is_noise = segment.record.segment_id.endswith("/noise")
-        if segment.record.point >= 0 and segment.record.kind in FITTED_KINDS and not is_noise:
+        # Soak and settle traces feed the point's thermal-rate estimate (procedures.estimate.thermal_rate).
+        used = segment.record.kind in FITTED_KINDS or segment.record.kind in TRACE_KINDS
+        if segment.record.point >= 0 and used and not is_noise:
             by_point[segment.record.point].append(segment)
-    return dict(sorted(by_point.items()))
+    # A point whose measurement never started (only its soak on disk) is no point to fit.
+    measured = {i: s for i, s in by_point.items() if any(x.record.kind in FITTED_KINDS for x in s)}
+    return dict(sorted(measured.items()))
 
 
 def _setpoint_c(campaign_dir: Path, index: int, segments: Sequence[Segment]) -> float:

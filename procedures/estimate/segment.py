@@ -15,6 +15,8 @@ from numpy.typing import NDArray
 
 SegmentKind = Literal["rate", "static", "soak", "settle"]
 SEGMENT_KINDS: tuple[str, ...] = ("rate", "static", "soak", "settle")
+# Kinds recorded as one-second means only (docs/mcap-format.md, /imu/trace).
+TRACE_KINDS: tuple[str, ...] = ("soak", "settle")
 NS_PER_S = 1_000_000_000
 
 

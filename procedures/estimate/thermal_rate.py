@@ -32,7 +32,7 @@ from numpy.typing import NDArray
 
 from procedures.estimate.drift import window_mean_covariance
 from procedures.estimate.earth import POSES, up_in_body
-from procedures.estimate.segment import NS_PER_S, Segment, TraceArrays
+from procedures.estimate.segment import NS_PER_S, TRACE_KINDS, Segment, TraceArrays
 from procedures.estimate.windows import SegmentMean
 
 FloatArray = NDArray[np.float64]
@@ -40,7 +40,6 @@ FloatArray = NDArray[np.float64]
 _AXES = "xyz"
 _DPH_PER_DPS = 3600.0
 _S_PER_MIN = 60.0
-TRACE_KINDS = ("soak", "settle")
 
 
 @dataclass(frozen=True)
