@@ -32,6 +32,7 @@ from orchestrator.report.tables import (
     noise_rows,
     point_rows,
     segment_rows,
+    thermal_rate_table,
     validation_rows,
 )
 from orchestrator.report.timeline import event_text, stops_of, timeline_start_ns
@@ -81,6 +82,7 @@ def build_context(data: ReportData) -> dict[str, Any]:
                 ],
                 "checks": check_rows(f"point {index}", (point.get("quality") or {}).get("checks") or {}),
                 "has_expanded": "expanded_uncertainty_k2" in point,
+                "thermal_rate": thermal_rate_table(point),
             }
         )
     plots: list[Plot] = []

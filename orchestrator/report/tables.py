@@ -412,3 +412,45 @@ def noise_rows(
             )
         )
     return rows
+
+
+@dataclass(frozen=True)
+class ThermalRateTable:
+    """A point's thermal-rate estimate: per axis (axis, coefficient, σ, applied, applied σ, resolved) and
+    the windows' IMU temperature rates (segment id, °C/min)."""
+
+    axes: list[tuple[str, str, str, str, str, bool]]
+    blocks: int
+    windows: list[tuple[str, str]]
+
+
+def thermal_rate_table(point: Mapping[str, Any]) -> ThermalRateTable | None:
+    thermal = point.get("thermal_rate")
+    if not isinstance(thermal, Mapping):
+        return None
+    prior: Any = thermal.get("prior_dph_per_cpm")
+    prior_dph_per_cpm = float(prior) if is_number(prior) else 0.0
+
+    def texts(key: str) -> list[str]:
+        values = thermal.get(key) or [None] * 3
+        return [significant(v, 3) if is_number(v) else "—" for v in values]
+
+    coefficient, sigma = texts("coefficient_dph_per_cpm"), texts("sigma_dph_per_cpm")
+    applied, applied_sigma = texts("applied_dph_per_cpm"), texts("applied_sigma_dph_per_cpm")
+    sigmas = thermal.get("sigma_dph_per_cpm") or [None] * 3
+    axes = [
+        (
+            AXES[i],
+            coefficient[i],
+            sigma[i],
+            applied[i],
+            applied_sigma[i],
+            bool(is_number(sigmas[i]) and float(sigmas[i]) < prior_dph_per_cpm),
+        )
+        for i in range(3)
+    ]
+    windows = [
+        (str(segment), fixed(rate, 4) if is_number(rate) else "—")
+        for segment, rate in (thermal.get("window_rates_c_per_min") or {}).items()
+    ]
+    return ThermalRateTable(axes, int(thermal.get("blocks") or 0), windows)

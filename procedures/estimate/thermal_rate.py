@@ -47,6 +47,8 @@ class ThermalRateSettings:
     """How the coefficient is estimated (docs/fitter.md, "Thermal rate")."""
 
     block_s: float = 30.0
+    # A window's temperature rate is the slope over at least this span about its centre.
+    rate_span_s: float = 300.0
     # A block needs this fraction of its seconds (a trace with gaps).
     min_block_fill: float = 0.8
     # Half-width of the temperature range around the point in which the bias is taken as linear in T.
@@ -107,6 +109,7 @@ class ThermalRate:
             "applied_dph_per_cpm": _json_list(self.applied_dph_per_cpm),
             "applied_sigma_dph_per_cpm": _json_list(self.applied_sigma_dph_per_cpm),
             "blocks": self.blocks,
+            "prior_dph_per_cpm": self.prior_dph_per_cpm,
         }
 
 
@@ -114,17 +117,46 @@ def _json_list(values: FloatArray) -> list[float | None]:
     return [float(v) if math.isfinite(float(v)) else None for v in values]
 
 
-def window_temperature_rate_c_per_min(segment: Segment, mean: SegmentMean) -> float:
-    """Least-squares slope of the IMU temperature against time over the window (°C/min)."""
-    imu = segment.imu.window(mean.window_start_ns, mean.window_end_ns)
-    if len(imu) < 2:
+def _temperature_seconds(segments: Sequence[Segment]) -> tuple[FloatArray, FloatArray]:
+    """The point's IMU temperature as one-second means (s since the epoch, °C): the samples of its rate and
+    static segments and the seconds of its traces, a second seen in both taken from the samples."""
+    times: list[NDArray[np.int64]] = []
+    temps: list[FloatArray] = []
+    for segment in segments:
+        if len(segment.imu):
+            second = segment.imu.t_ns // NS_PER_S
+            unique, inverse = np.unique(second, return_inverse=True)
+            times.append(unique)
+            temps.append(np.bincount(inverse, segment.imu.temperature_c) / np.bincount(inverse))
+    for segment in segments:
+        if len(segment.trace):
+            times.append(segment.trace.t_ns // NS_PER_S)
+            temps.append(segment.trace.temperature_c)
+    if not times:
+        return np.zeros(0), np.zeros(0)
+    all_t, all_temp = np.concatenate(times), np.concatenate(temps)
+    unique, first = np.unique(all_t, return_index=True)
+    finite = np.isfinite(all_temp[first])
+    return (unique[finite] + 0.5).astype(np.float64), all_temp[first][finite]
+
+
+def window_temperature_rate_c_per_min(
+    t_s: FloatArray, temperature_c: FloatArray, mean: SegmentMean, span_s: float
+) -> float:
+    """Least-squares slope of the IMU temperature against time (°C/min) over the window, widened to at
+    least ``span_s`` about its centre: a readout in 0.01 °C steps shows no slope over a few seconds."""
+    start_s, end_s = mean.window_start_ns / NS_PER_S, mean.window_end_ns / NS_PER_S
+    half_s = max(end_s - start_s, span_s) / 2.0
+    centre_s = (start_s + end_s) / 2.0
+    lo, hi = np.searchsorted(t_s, [centre_s - half_s, centre_s + half_s])
+    t, temp = t_s[lo:hi] - centre_s, temperature_c[lo:hi]
+    if t.size < 2:
         return 0.0
-    t_s = (imu.t_ns - imu.t_ns[0]).astype(np.float64) / NS_PER_S
-    t_s -= t_s.mean()
-    denominator = float(t_s @ t_s)
+    t = t - t.mean()
+    denominator = float(t @ t)
     if denominator == 0.0:
         return 0.0
-    return float(t_s @ (imu.temperature_c - imu.temperature_c.mean())) / denominator * _S_PER_MIN
+    return float(t @ (temp - temp.mean())) / denominator * _S_PER_MIN
 
 
 @dataclass(frozen=True)
@@ -309,9 +341,10 @@ def thermal_rate_for_point(
     settings: ThermalRateSettings,
 ) -> ThermalRate:
     """The windows' temperature rates and the coefficient near the point's mean window temperature."""
-    by_id = {s.record.segment_id: s for s in segments}
+    t_s, temperature_c = _temperature_seconds(segments)
     rates = {
-        m.record.segment_id: window_temperature_rate_c_per_min(by_id[m.record.segment_id], m) for m in means
+        m.record.segment_id: window_temperature_rate_c_per_min(t_s, temperature_c, m, settings.rate_span_s)
+        for m in means
     }
     weights = np.array([m.n_samples for m in means], dtype=np.float64)
     point_c = (

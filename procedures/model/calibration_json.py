@@ -104,6 +104,7 @@ class ThermalRateJson(_Strict):
     applied_dph_per_cpm: Vector
     applied_sigma_dph_per_cpm: Vector
     blocks: int
+    prior_dph_per_cpm: float
 
 
 class Point(_Strict):
