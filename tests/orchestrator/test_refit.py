@@ -70,6 +70,8 @@ def test_refit_points_are_identical_to_the_engines(refitted: tuple[dict[str, Any
     """The fitter's input is the same whether it comes from the files or from the engine in memory."""
     engine, copy = refitted
     assert load(copy / "calibration.json")["points"] == engine["points"]
+    # The soak and settle traces (/imu/trace) are part of that input: the thermal-rate fit saw them.
+    assert all(point["thermal_rate"]["blocks"] > 0 for point in engine["points"])
 
 
 def test_a_segment_read_alone_equals_the_directory_view(quick_dry_run: Path, tmp_path: Path) -> None:
