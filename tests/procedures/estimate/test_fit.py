@@ -118,6 +118,7 @@ POINT_KEYS = {
     "sigma",
     "unobservable",
     "quality",
+    "thermal_rate",
 }
 GYRO_KEYS = {"bias_dph", "scale_factor_ppm", "misalignment_urad", "asymmetry_ppm", "nonlinearity_ppm"}
 ACCEL_KEYS = {"bias_ug", "scale_factor_ppm", "misalignment_urad"}

@@ -95,6 +95,7 @@ def test_top_level_shape_and_point_order() -> None:
         "expanded_uncertainty_k2",
         "unobservable",
         "quality",
+        "thermal_rate",
     ]
     model = calibration["temperature_model"]
     assert list(model) == ["extrapolation", "quality", "families"]
