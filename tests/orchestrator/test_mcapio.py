@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import itertools
+import math
 import signal
 import subprocess
 import sys
@@ -22,6 +23,7 @@ from mcap.stream_reader import breakup_chunk
 from orchestrator.mcapio import McapReadError, read_campaign_segments, read_channel, recover_mcap
 from orchestrator.mcapwriter import McapWriter
 from orchestrator.recorder import SegmentWriter
+from procedures.estimate.segment import NS_PER_S, SegmentRecord
 from tests.orchestrator.test_recorder import EPOCH_NS, PERIOD_NS, PROCEDURE, STATION, imu_arrays, record
 
 
@@ -204,3 +206,38 @@ def test_recovery_stops_at_a_message_on_an_undefined_channel(tmp_path: Path) -> 
     report = recover_mcap(src, tmp_path / "out.mcap")
     assert report.messages_kept == 1
     assert report.error is not None and report.error.endswith(f"{src}: message on unknown channel 2")
+
+
+finite = st.floats(min_value=-1e3, max_value=1e3, allow_nan=False)
+
+
+@settings(max_examples=25, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture])
+@given(
+    seconds=st.lists(
+        st.tuples(st.lists(finite, min_size=6, max_size=6), st.none() | finite, st.integers(1, 400)),
+        min_size=1,
+        max_size=6,
+    )
+)
+def test_soak_traces_read_back_bit_identical_with_null_as_nan(
+    tmp_path: Path, seconds: list[tuple[list[float], float | None, int]]
+) -> None:
+    path = tmp_path / "soak.mcap"
+    path.unlink(missing_ok=True)
+    writer = SegmentWriter(path, station_meta=STATION, procedure_meta=PROCEDURE)
+    for k, (values, temperature_c, n) in enumerate(seconds):
+        temperature = math.nan if temperature_c is None else temperature_c
+        writer.write_trace(EPOCH_NS + k * NS_PER_S, values[:3], values[3:], temperature, n)
+    soak = SegmentRecord(
+        "p0/soak", 0, 20.0, "+Z", "soak", 0.0, None, EPOCH_NS, EPOCH_NS + len(seconds) * NS_PER_S
+    )
+    writer.write_segment(soak)
+    writer.finish()
+    _, _, (segment,) = read_campaign_segments(tmp_path)
+    trace = segment.trace
+    assert trace.t_ns.tolist() == [EPOCH_NS + k * NS_PER_S for k in range(len(seconds))]
+    assert trace.gyro_dps.tolist() == [v[:3] for v, _, _ in seconds]
+    assert trace.accel_g.tolist() == [v[3:] for v, _, _ in seconds]
+    assert trace.n.tolist() == [n for _, _, n in seconds]
+    expected = [math.nan if t is None else t for _, t, _ in seconds]
+    np.testing.assert_array_equal(trace.temperature_c, expected)
