@@ -341,9 +341,15 @@ def thermal_rate_for_point(
     settings: ThermalRateSettings,
 ) -> ThermalRate:
     """The windows' temperature rates and the coefficient near the point's mean window temperature."""
-    t_s, temperature_c = _temperature_seconds(segments)
+    # Per pose: the span about a pose's last window must not reach into the next flip's door opening.
+    series = {
+        pose: _temperature_seconds([s for s in segments if s.record.pose == pose])
+        for pose in {m.record.pose for m in means}
+    }
     rates = {
-        m.record.segment_id: window_temperature_rate_c_per_min(t_s, temperature_c, m, settings.rate_span_s)
+        m.record.segment_id: window_temperature_rate_c_per_min(
+            *series[m.record.pose], m, settings.rate_span_s
+        )
         for m in means
     }
     weights = np.array([m.n_samples for m in means], dtype=np.float64)
