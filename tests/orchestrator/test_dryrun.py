@@ -25,11 +25,12 @@ from tests.orchestrator.truth_scores import assert_within, campaign_z_scores
 pytestmark = pytest.mark.slow
 
 # sha256 of the calibration.json of `fogcal dry-run [--procedure quick]` (seed 1) since the simulator's
-# bias instability became flicker noise (issue 13), with the software version and the procedure file's
-# sha256 blanked: a renovation must leave every other byte as it was.
+# bias instability became flicker noise (issue 13) and the points carry the thermal-rate estimate (the
+# rate windows corrected by it), with the software version and the procedure file's sha256 blanked: a
+# renovation must leave every other byte as it was.
 CALIBRATION_DIGEST = {
-    "quick": "d5f0236bbea43897f2d40a7ffb9c7f032162bc7ab974574d849c24c3bb6fbb33",
-    "full_temperature_tripartite": "7da3da3acd8ed55531ce8e5ad716afa698ccba1902f0e5fc0ce4eec33d45fd5f",
+    "quick": "403363bf80e569bd13e55e55b0caeeb928edb0d6053661a1a78d977888e922bb",
+    "full_temperature_tripartite": "4c6110aa87b642b5dffc1f4a633269364fe383db4bf77813509db091b0509665",
 }
 
 
