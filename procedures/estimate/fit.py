@@ -19,7 +19,7 @@ A parameter in the null space of its design is refused: ``null`` and named in ``
 from __future__ import annotations
 
 import math
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field, replace
 from typing import Any
 
@@ -38,6 +38,7 @@ from procedures.estimate.earth import (
     vertical_earth_rate_dps,
 )
 from procedures.estimate.segment import Segment, StationInfo
+from procedures.estimate.thermal_rate import ThermalRate, ThermalRateSettings, thermal_rate_for_point
 from procedures.estimate.variance import (
     ChannelModel,
     ComponentEstimate,
@@ -95,6 +96,7 @@ class FitOptions:
     # One bias instability for a sensor's three axes unless a likelihood-ratio test rejects that at this
     # probability (docs/fitter.md, §2).
     axis_homogeneity_probability: float = 0.05
+    thermal_rate: ThermalRateSettings = field(default_factory=ThermalRateSettings)
 
 
 @dataclass(frozen=True)
@@ -209,6 +211,7 @@ class PointResult:
     noise: PointNoise
     findings: tuple[str, ...] = ()
     segment_means: tuple[SegmentMean, ...] = field(default=(), repr=False)
+    thermal_rate: ThermalRate | None = None
 
     @property
     def passed(self) -> bool:
@@ -234,6 +237,7 @@ class PointResult:
                 "checks": {name: check.to_json() for name, check in self.checks.items()},
                 "pass": self.passed,
             },
+            "thermal_rate": None if self.thermal_rate is None else self.thermal_rate.to_json(),
         }
 
 
@@ -371,6 +375,7 @@ class _GyroFit:
     chi2: float
     dof: int
     drift: ComponentEstimate
+    thermal: ThermalRate
 
 
 def _variance_components(
@@ -401,7 +406,12 @@ def _gyro_drift(
     return _variance_components(models, prior, options)
 
 
-def _fit_gyro(rate_means: Sequence[SegmentMean], station: StationInfo, options: FitOptions) -> _GyroFit:
+def _fit_gyro(
+    rate_means: Sequence[SegmentMean],
+    station: StationInfo,
+    options: FitOptions,
+    thermal_for: Callable[[FloatArray], ThermalRate],
+) -> _GyroFit:
     vertical_dps = vertical_earth_rate_dps(station.latitude_deg)
     n = len(rate_means)
     inputs = np.array([_input_body(m.record.pose, m.rate_dps + vertical_dps) for m in rate_means]).reshape(
@@ -415,6 +425,7 @@ def _fit_gyro(rate_means: Sequence[SegmentMean], station: StationInfo, options: 
     kernel = _drift_kernel(rate_means, options.bias_instability_band_s)
     prior = options.gyro_bias_instability_dph
     drift: ComponentEstimate | None = None
+    thermal: ThermalRate | None = None
 
     # Rates of both signs on an axis give K₊ and K₋, the bias coming from the poses where the axis sees
     # no rate: asymmetry needs one magnitude. Only a second magnitude separates the nonlinearity from K.
@@ -443,11 +454,24 @@ def _fit_gyro(rate_means: Sequence[SegmentMean], station: StationInfo, options: 
             designs.append(np.column_stack(columns))
         if drift is None:
             # The variance components from the first pass's designs: the second pass moves the
-            # asymmetry and nonlinear columns at second order only.
+            # asymmetry and nonlinear columns at second order only. The thermal-rate estimate needs the
+            # measured bias instability for its own blocks' covariance, so it comes after it.
             drift = _gyro_drift(designs, observed, white, kernel, prior, options)
+            thermal = thermal_for(np.sqrt(drift.used) * _DPH_PER_DPS)
+            temperature_rates = np.array(
+                [thermal.window_rates_c_per_min[m.record.segment_id] for m in rate_means]
+            )
+            # Thermal-rate hook (procedures.estimate.thermal_rate): each window corrected by −c·Ṫ, c's σ
+            # a fully correlated term of the covariance.
+            corrected = observed - thermal.offset_dps(temperature_rates)
+            covariances = [
+                np.diag(white[:, axis])
+                + drift.used[axis] * kernel
+                + thermal.covariance_dps2(temperature_rates, axis)
+                for axis in range(3)
+            ]
         for axis, design in enumerate(designs):
-            cov = np.diag(white[:, axis]) + drift.used[axis] * kernel
-            solutions.append(_solve_gls(design, observed[:, axis], cov))
+            solutions.append(_solve_gls(design, corrected[:, axis], covariances[axis]))
         for i in range(3):
             for j in range(3):
                 if j != i:
@@ -479,13 +503,16 @@ def _fit_gyro(rate_means: Sequence[SegmentMean], station: StationInfo, options: 
             extra += 1
         if nonlinear[i]:
             value["nonlin"][i], sigma["nonlin"][i] = _ratio(extra, k_index, x, cov, _PPM)
+    # The pass loop runs at least once, and its first pass sets both.
+    assert drift is not None and thermal is not None
     return _GyroFit(
         GyroCoefficients(value["bias"], value["sf"], mis_value, value["asym"], value["nonlin"]),
         GyroCoefficients(sigma["bias"], sigma["sf"], mis_sigma, sigma["asym"], sigma["nonlin"]),
         1.0 + value["sf"] / _PPM,
         chi2,
         dof,
-        drift if drift is not None else estimate_components_without_data(3, prior),
+        drift,
+        thermal,
     )
 
 
@@ -739,7 +766,8 @@ def fit_point(
     validation: bool = False,
     options: FitOptions = FitOptions(),
 ) -> PointResult:
-    """Fit one temperature point from its ``rate`` and ``static`` segments (other kinds are ignored)."""
+    """Fit one temperature point from its ``rate`` and ``static`` segments; the traces of its ``soak`` and
+    ``settle`` segments give the thermal-rate coefficient (procedures.estimate.thermal_rate)."""
     settings = options.windows
     means: list[SegmentMean] = []
     findings: list[str] = []
@@ -764,7 +792,18 @@ def fit_point(
     means = [next(pooled[m.record.kind]) for m in means]
     gravity_g = station.gravity_mps2 / G0_MPS2
 
-    gyro = _fit_gyro(rate_means, station, options)
+    def thermal_for(bias_instability_dph: FloatArray) -> ThermalRate:
+        return thermal_rate_for_point(
+            segments,
+            means,
+            bias_instability_dph=bias_instability_dph,
+            bias_instability_band_s=options.bias_instability_band_s,
+            settings=options.thermal_rate,
+        )
+
+    gyro = _fit_gyro(rate_means, station, options, thermal_for)
+    thermal = gyro.thermal
+    findings += thermal.findings()
     accel = _fit_accel(static_means, rate_means, gravity_g, options)
     lever = _fit_lever_arm(rate_means, static_means, accel, gravity_g, options)
     noise = PointNoise(
@@ -849,4 +888,5 @@ def fit_point(
         noise=noise,
         findings=tuple(findings),
         segment_means=tuple(means),
+        thermal_rate=thermal,
     )

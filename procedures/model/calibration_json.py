@@ -127,6 +127,18 @@ class PointNoise(_Strict):
     accel: AccelPointNoise
 
 
+class ThermalRateJson(_Strict):
+    """The windows' IMU temperature rates and the gyro thermal-rate coefficient (docs/fitter.md)."""
+
+    window_rates_c_per_min: dict[str, float]
+    coefficient_dph_per_cpm: Vector
+    sigma_dph_per_cpm: Vector
+    applied_dph_per_cpm: Vector
+    applied_sigma_dph_per_cpm: Vector
+    blocks: int
+    prior_dph_per_cpm: float
+
+
 class Point(_Strict):
     """One temperature point."""
 
@@ -143,6 +155,8 @@ class Point(_Strict):
     # Null in a point fitted before the fitter measured its noise.
     noise: PointNoise | None
     quality: Quality
+    # Absent in files written before the thermal-rate estimator.
+    thermal_rate: ThermalRateJson | None = None
 
 
 class PerMethod(_Strict, Generic[Element]):

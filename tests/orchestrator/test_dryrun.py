@@ -24,12 +24,12 @@ from tests.orchestrator.truth_scores import assert_within, campaign_z_scores
 
 pytestmark = pytest.mark.slow
 
-# sha256 of the calibration.json of `fogcal dry-run [--procedure quick]` (seed 1) since the fitter measures
-# its own noise (issue 13), with the software version and the procedure file's
-# sha256 blanked: a renovation must leave every other byte as it was.
+# sha256 of the calibration.json of `fogcal dry-run [--procedure quick]` (seed 1) since the fitter
+# measures its own noise and corrects the thermal rate (issue 13), with the software version and the
+# procedure file's sha256 blanked: a renovation must leave every other byte as it was.
 CALIBRATION_DIGEST = {
-    "quick": "d861674afcf02684a5fa013503ac5b620a7c80542ad324d402ac3aa986382377",
-    "full_temperature_tripartite": "ca5c44f39bc281d6cbd66cb489ddc6f5fbaaaaaf53356cb403f7ea3d62d4f8bb",
+    "quick": "c6961d6922a254d50102187a5b2f11d9cea0ae101c69a8ac1afa06c8c4cbf95c",
+    "full_temperature_tripartite": "ad061adf33a54571b04316b342fb59bedc01fbba18b8a85901b96a8d3f681154",
 }
 
 

@@ -168,6 +168,7 @@ POINT_KEYS = {
     "unobservable",
     "noise",
     "quality",
+    "thermal_rate",
 }
 GYRO_KEYS = {"bias_dph", "scale_factor_ppm", "misalignment_urad", "asymmetry_ppm", "nonlinearity_ppm"}
 ACCEL_KEYS = {"bias_ug", "scale_factor_ppm", "misalignment_urad"}

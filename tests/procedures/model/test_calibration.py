@@ -97,6 +97,7 @@ def test_top_level_shape_and_point_order() -> None:
         "unobservable",
         "noise",
         "quality",
+        "thermal_rate",
     ]
     model = calibration["temperature_model"]
     assert list(model) == ["extrapolation", "quality", "families"]
