@@ -88,7 +88,9 @@ async def make_bench(clock_kind: str, profile: str = "fogcal_table_v1") -> Async
         await server.stop()
 
 
-@pytest.fixture(params=["virtual", "real"])
+# The real clock's margins (REAL_SLACK_S) hold on a host that is not running other tests' dry-runs at
+# the same time (tests/conftest.py).
+@pytest.fixture(params=["virtual", pytest.param("real", marks=pytest.mark.realtime)])
 def clock_kind(request: pytest.FixtureRequest) -> str:
     return str(request.param)
 

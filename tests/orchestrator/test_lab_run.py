@@ -27,7 +27,7 @@ from simulators.world import World
 from tests.orchestrator.simulate_process import fogcal, running_simulate
 from tests.orchestrator.truth_scores import assert_within, z_scores
 
-pytestmark = pytest.mark.slow
+pytestmark = [pytest.mark.slow, pytest.mark.realtime]
 
 SPEED = 50.0
 FAST_SETTLING_IMU = "thermal: {time_constant_s: 120.0}\n"

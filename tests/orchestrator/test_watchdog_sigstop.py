@@ -28,7 +28,7 @@ from tests.orchestrator.simulate_process import (
     stop_process,
 )
 
-pytestmark = pytest.mark.slow
+pytestmark = [pytest.mark.slow, pytest.mark.realtime]
 
 PROCEDURE = Path(__file__).parent / "procedures" / "realtime.yaml"
 # 15 min of lab time per run: some 20 s of real time each way. The frame loss a loaded machine causes at
