@@ -36,6 +36,7 @@ import numpy as np  # noqa: E402
 import yaml  # noqa: E402
 
 from bench.common import Result, print_results  # noqa: E402
+from procedures.coefficients import POINT_FAMILIES  # noqa: E402
 from procedures.estimate.drift import window_mean_covariance  # noqa: E402
 from procedures.estimate.earth import body_to_table, vertical_earth_rate_dps  # noqa: E402
 from procedures.estimate.fit import FitOptions, PointResult, fit_point  # noqa: E402
@@ -48,16 +49,7 @@ from simulators.truth import Truth, default_truth, parse_truth  # noqa: E402
 from simulators.world import World  # noqa: E402
 
 EPOCH_NS = 1_767_225_600_000_000_000
-FAMILIES = (
-    ("gyro", "bias_dph"),
-    ("gyro", "scale_factor_ppm"),
-    ("gyro", "misalignment_urad"),
-    ("gyro", "asymmetry_ppm"),
-    ("gyro", "nonlinearity_ppm"),
-    ("accel", "bias_ug"),
-    ("accel", "scale_factor_ppm"),
-    ("accel", "misalignment_urad"),
-)
+FAMILIES = tuple((family.split(".")[0], family.split(".")[1]) for family in POINT_FAMILIES)
 
 
 def _log_uniform(rng: np.random.Generator, low: float, high: float) -> float:

@@ -7,22 +7,14 @@ from typing import Any
 import numpy as np
 import pytest
 
+from procedures.coefficients import POINT_FAMILIES
 from procedures.estimate.fit import FitOptions
 from procedures.estimate.windows import MeanMethod, WindowSettings
 from simulators.scenario import ScenarioPlan
 from simulators.truth import parse_truth
 from tests.procedures.conftest import HONEST_OPTIONS, SeedFit, fit_seed, full_truth
 
-FAMILIES = (
-    ("gyro", "bias_dph"),
-    ("gyro", "scale_factor_ppm"),
-    ("gyro", "misalignment_urad"),
-    ("gyro", "asymmetry_ppm"),
-    ("gyro", "nonlinearity_ppm"),
-    ("accel", "bias_ug"),
-    ("accel", "scale_factor_ppm"),
-    ("accel", "misalignment_urad"),
-)
+FAMILIES = tuple((family.split(".")[0], family.split(".")[1]) for family in POINT_FAMILIES)
 
 
 def _off_diagonal(values: np.ndarray) -> np.ndarray:
