@@ -23,7 +23,7 @@ from drivers.chamber import ChamberFields, chamber_fields
 from drivers.regmap import RegisterField, RegisterMap, decode_field, encode_field, load_register_map
 from simulators.faults import FaultPlan, ModbusFaultInjector
 from simulators.modbus_tcp import ModbusTcpDeviceServer, Table
-from simulators.serial_pty import RtuOnPty
+from simulators.serial_pty import RtuOnPty, rtu_action
 
 HOLDING_FUNCTIONS = (3, 6, 16)
 
@@ -124,7 +124,7 @@ class ChamberServer:
                 holding or placeholder,
                 inputs or placeholder,
             ),
-            action=self._rtu_action,
+            action=rtu_action(self, self.function_codes, self.injector),
         )
 
     def read_registers(self, table: Table, address: int, count: int) -> list[int] | ExcCodes:
@@ -157,31 +157,6 @@ class ChamberServer:
                 if f.table == "holding" and f.address < address + count and f.end > address
             ]
         return touched
-
-    async def _rtu_action(
-        self,
-        function_code: int,
-        start_address: int,
-        address: int,
-        count: int,
-        registers: list[int],
-        set_values: list[int] | list[bool] | None,
-    ) -> ExcCodes | None:
-        if function_code not in self.function_codes:
-            return ExcCodes.ILLEGAL_FUNCTION
-        # pymodbus reads the register back after an FC6 write to build the echo: one request, one decision.
-        if not (function_code == 6 and set_values is None):
-            refused = await self.injector.gate(function_code)
-            if refused is not None:
-                return refused
-        if set_values is not None:
-            return self.write_registers(address, [int(v) for v in set_values])
-        result = self.read_registers("input" if function_code == 4 else "holding", address, count)
-        if isinstance(result, ExcCodes):
-            return result
-        offset = address - start_address
-        registers[offset : offset + count] = result
-        return None
 
     def _latched(self, t_ns: int) -> tuple[dict[str, float | int | str], dict[str, list[int]]]:
         """The values at ``t_ns`` and their encodings so far, shared by the requests of one poll (a

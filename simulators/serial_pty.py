@@ -11,12 +11,20 @@ import asyncio
 import contextlib
 import os
 import tty
-from collections.abc import Callable
+from collections.abc import Callable, Coroutine
 from dataclasses import dataclass
-from typing import Any
+from typing import Any, cast
 
 from pymodbus import FramerType
+from pymodbus.constants import ExcCodes
 from pymodbus.server import ModbusSerialServer
+
+from simulators.faults import ModbusFaultInjector
+from simulators.modbus_tcp import CoilDevice, RegisterDevice
+
+RtuAction = Callable[
+    [int, int, int, int, list[int], list[int] | list[bool] | None], Coroutine[None, None, ExcCodes | None]
+]
 
 
 class PtyPump:
@@ -92,3 +100,41 @@ class RtuOnPty:
             await self.server.shutdown()
         finally:
             self.pump.close()
+
+
+def rtu_action(
+    device: RegisterDevice, function_codes: frozenset[int], injector: ModbusFaultInjector
+) -> RtuAction:
+    """The ``SimDevice`` action of a simulated controller on RTU: every request answered from the
+    controller's own registers (the ones its TCP server serves), through its fault injector. FC5 goes to
+    the device's coils, so only a :class:`CoilDevice` may list it in ``function_codes``."""
+
+    async def action(
+        function_code: int,
+        start_address: int,
+        address: int,
+        count: int,
+        registers: list[int],
+        set_values: list[int] | list[bool] | None,
+    ) -> ExcCodes | None:
+        if function_code not in function_codes:
+            return ExcCodes.ILLEGAL_FUNCTION
+        # pymodbus reads the register back after an FC6 write to build the echo: one request, one decision.
+        if not (function_code == 6 and set_values is None):
+            refused = await injector.gate(function_code)
+            if refused is not None:
+                return refused
+        if function_code == 5:
+            # pymodbus calls again without values to build its echo.
+            coils = cast(CoilDevice, device)
+            return None if set_values is None else coils.write_coil(address, bool(set_values[0]))
+        if set_values is not None:
+            return device.write_registers(address, [int(v) for v in set_values])
+        result = device.read_registers("input" if function_code == 4 else "holding", address, count)
+        if isinstance(result, ExcCodes):
+            return result
+        offset = address - start_address
+        registers[offset : offset + count] = result
+        return None
+
+    return action

@@ -36,7 +36,7 @@ from drivers.regmap import (
 from drivers.table import DEFAULT_TABLE_PROFILE, TableFault, TableMap, table_map
 from simulators.faults import FaultPlan, ModbusFaultInjector
 from simulators.modbus_tcp import ModbusTcpDeviceServer, Table
-from simulators.serial_pty import RtuOnPty
+from simulators.serial_pty import RtuOnPty, rtu_action
 
 if TYPE_CHECKING:
     from simulators.world import World
@@ -198,7 +198,7 @@ class TableServer:
             self._rtu = None
 
     def _rtu_device(self) -> SimDevice:
-        # pymodbus holds a register image per field; every request is answered by ``_rtu_action`` from
+        # pymodbus holds a register image per field; every request is answered by ``rtu_action`` from
         # the controller's own registers (the same ones the TCP server serves).
         blocks = {
             table: [
@@ -223,36 +223,8 @@ class TableServer:
                 blocks["holding"] or placeholder,
                 blocks["input"] or placeholder,
             ),
-            action=self._rtu_action,
+            action=rtu_action(self, self.function_codes, self.injector),
         )
-
-    async def _rtu_action(
-        self,
-        function_code: int,
-        start_address: int,
-        address: int,
-        count: int,
-        registers: list[int],
-        set_values: list[int] | list[bool] | None,
-    ) -> ExcCodes | None:
-        if function_code not in self.function_codes:
-            return ExcCodes.ILLEGAL_FUNCTION
-        # pymodbus reads the register back after an FC6 write to build the echo: one request, one decision.
-        if not (function_code == 6 and set_values is None):
-            refused = await self.injector.gate(function_code)
-            if refused is not None:
-                return refused
-        if function_code == 5:
-            # pymodbus calls again without values to build its echo.
-            return None if set_values is None else self.write_coil(address, bool(set_values[0]))
-        if set_values is not None:
-            return self.write_registers(address, [int(v) for v in set_values])
-        result = self.read_registers("input" if function_code == 4 else "holding", address, count)
-        if isinstance(result, ExcCodes):
-            return result
-        offset = address - start_address
-        registers[offset : offset + count] = result
-        return None
 
     # -- fault injection --------------------------------------------------------------------------------
 
