@@ -7,8 +7,9 @@ uniform in 0–0.05 °/h/√h. Every campaign is the default procedure with no n
 (``fit_options`` of the built-in ``full_temperature_tripartite``).
 
 Data path: in process, ``simulators.scenario`` drives the simulated world through the procedure's
-segment plan (``plan_for``: its points, poses, ABBA rates, settling, holds) and the fitter and the
-assembler run on the exact world samples, as ``bench/fit.py`` does. What a dry-run adds is not here: the
+segment plan (``plan_for``: its points, poses, ABBA rates, settling, holds, and the one-second soak and
+settle traces the engine records) and the fitter and the assembler run on the exact world samples, as
+``bench/fit.py`` does. What a dry-run adds is not here: the
 Modbus table and chamber, the recorder and MCAP files, the engine's soak criteria (the scenario soaks
 3 h and re-stabilises 15 min after each flip). The fitted numbers are the same function of the samples.
 
@@ -25,6 +26,7 @@ import argparse
 import math
 import sys
 from collections import defaultdict
+from dataclasses import replace
 from pathlib import Path
 from typing import Any
 
@@ -129,7 +131,8 @@ def noise_limit(
 def run_campaign(seed: int, procedure: Procedure) -> dict[str, Any]:
     truth, noise = random_truth(seed)
     world = World(truth, seed, EPOCH_NS)
-    points = Scenario(world, plan_for(procedure)).run_campaign()
+    # With the engine's one-second soak and settle traces, from which the fitter takes the thermal rate.
+    points = Scenario(world, replace(plan_for(procedure), traces=True)).run_campaign()
     station = station_info(world)
     options = fit_options(procedure)
     results = [
