@@ -742,26 +742,12 @@ class _RequestFails(FaultPlan):
 
 @pytest.mark.parametrize("transport", ["tcp", "rtu"])
 async def test_a_lost_coil_reply_sets_the_coil_again_without_harm(tmp_path: Path, transport: str) -> None:
-    profile = coils_profile(tmp_path)
-    clock = VirtualClock(T0_NS)
-    server = TableServer(World(default_truth(), 3, T0_NS), clock, max_rate_dps=300.0, profile=profile)
-    if transport == "tcp":
-        link = ModbusLink(name="table", transport="tcp", port=await server.start_tcp(), timeout_s=0.3)
-    else:
-        link = ModbusLink(name="table", transport="rtu", serial_port=await server.start_rtu(), timeout_s=0.3)
-    table = ModbusRateTable(
-        link, load_register_map("table", profile), clock, heartbeat_period_s=0.5, watchdog_timeout_s=2.0
-    )
-    await table.connect()
-    try:
+    async for bench in modbus_bench(transport, "plain_coils", tmp_path):
         # Rate set point and its read-back, acceleration and its read-back, then the RUN coil.
-        server.faults = _RequestFails(5, "drop")
-        await table.set_rate(20.0, 40.0)
-        assert link.counters.unanswered_writes == 1
-        assert [r.command for r in server.command_log] == ["START", "START"]
-        assert (await table.read_state()).mode == "RATE"
-        await clock.sleep(2.0)
-        assert (await table.read_state()).rate_dps == pytest.approx(20.0 * RATE_ERROR, rel=1e-6)
-    finally:
-        await table.close()
-        await server.stop()
+        bench.server.faults = _RequestFails(5, "drop")
+        await bench.table.set_rate(20.0, 40.0)
+        assert bench.link.counters.unanswered_writes == 1
+        assert [r.command for r in bench.server.command_log] == ["START", "START"]
+        assert (await bench.table.read_state()).mode == "RATE"
+        await bench.clock.sleep(2.0)
+        assert (await bench.table.read_state()).rate_dps == pytest.approx(20.0 * RATE_ERROR, rel=1e-6)
