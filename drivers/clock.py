@@ -92,16 +92,37 @@ class RealClock:
         if period_s <= 0:
             raise ValueError("period_s must be positive")
 
+        timer = _RealTimer()
+
         async def loop() -> None:
             # Scheduled against absolute times so that a slow task does not make the period drift.
             next_ns = self.now_ns() + round(period_s * NS_PER_S)
-            while True:
+            while not timer.cancelled:
                 await self.sleep_until(next_ns)
+                if timer.cancelled:
+                    return
                 await task()
                 next_ns += round(period_s * NS_PER_S)
                 next_ns = max(next_ns, self.now_ns())
 
-        return asyncio.get_running_loop().create_task(loop(), name=name or "clock.every")
+        timer.task = asyncio.get_running_loop().create_task(loop(), name=name or "clock.every")
+        return timer
+
+
+class _RealTimer:
+    """A periodic task on the real clock. Cancelling the asyncio task alone is not enough: on Python
+    3.11 a cancellation that arrives as an awaited reply completes is swallowed by
+    ``asyncio.wait_for`` (which pymodbus awaits every request in), and the loop would go on. The flag
+    ends the loop at its next step whatever the task saw."""
+
+    def __init__(self) -> None:
+        self.cancelled = False
+        self.task: asyncio.Task[None] | None = None
+
+    def cancel(self) -> None:
+        self.cancelled = True
+        if self.task is not None:
+            self.task.cancel()
 
 
 @dataclass(order=True)

@@ -1,4 +1,5 @@
 import asyncio
+import contextlib
 
 import pytest
 
@@ -126,3 +127,24 @@ async def test_a_real_sleep_ends_when_woken() -> None:
     await clock.sleep(30.0, wake=wake)
     assert wake.is_set()
     assert clock.now_ns() - started < 10 * NS_PER_S
+
+
+async def test_a_cancelled_real_timer_stops_even_if_its_task_swallows_the_cancellation() -> None:
+    # Python 3.11's asyncio.wait_for (awaited by pymodbus for every reply) can swallow a cancellation
+    # that arrives as the reply completes; here the task's first run swallows it outright.
+    clock = RealClock(speed=100.0)
+    runs: list[int] = []
+    started = asyncio.Event()
+
+    async def swallowing_task() -> None:
+        runs.append(clock.now_ns())
+        started.set()
+        if len(runs) == 1:
+            with contextlib.suppress(asyncio.CancelledError):
+                await asyncio.sleep(0.05)
+
+    timer = clock.every(1.0, swallowing_task)
+    await started.wait()
+    timer.cancel()
+    await asyncio.sleep(0.2)
+    assert len(runs) == 1, "the timer ran again after it was cancelled"
