@@ -99,11 +99,32 @@ def z_scores(point: dict[str, Any], truth: dict[str, Any]) -> dict[str, np.ndarr
     return scores
 
 
+def _walk_window_covariance(start_s: np.ndarray, end_s: np.ndarray) -> np.ndarray:
+    """Covariance of window means of a unit Wiener process that is 0 at t = 0 (power-on): the mean over
+    both windows of min(s, t), from F(x, y) = ∫₀ˣ∫₀ʸ min(s, t) = m²M/2 − m³/6 (m, M the smaller and the
+    larger of x, y) by inclusion-exclusion."""
+
+    def f(x: np.ndarray, y: np.ndarray) -> np.ndarray:
+        low, high = np.minimum(x, y), np.maximum(x, y)
+        return np.asarray(low**2 * high / 2.0 - low**3 / 6.0)
+
+    a1, b1 = start_s[:, None], end_s[:, None]
+    a2, b2 = start_s[None, :], end_s[None, :]
+    integral = f(b1, b2) - f(a1, b2) - f(b1, a2) + f(a1, a2)
+    return np.asarray(integral / ((b1 - a1) * (b2 - a2)))
+
+
 def noise_limit(
-    result: PointResult, latitude_deg: float, rate_hz: float, arw: float, gyro_b: float
+    result: PointResult,
+    latitude_deg: float,
+    rate_hz: float,
+    arw: float,
+    gyro_b: float,
+    walk_dph_rthr: np.ndarray,
 ) -> tuple[np.ndarray, np.ndarray]:
     """GLS σ of the gyro bias (°/h) and scale factor (ppm) with the truth's noise: white from the ARW,
-    drift from the fitter's kernel at the truth's B, the point's own design."""
+    drift from the fitter's kernel at the truth's B, each axis's rate random walk since power-on (the
+    walk the point's bias carries is as much its error as the windows' noise), the point's own design."""
     means: list[SegmentMean] = [m for m in result.segment_means if m.record.kind == "rate"]
     vertical = vertical_earth_rate_dps(latitude_deg)
     inputs = np.array([body_to_table(m.record.pose).T @ [0.0, 0.0, m.rate_dps + vertical] for m in means])
@@ -112,9 +133,13 @@ def noise_limit(
     end = np.array([(m.window_end_ns - reference_ns) / 1e9 for m in means])
     drift = window_mean_covariance(start, end, FitOptions().bias_instability_band_s) * (gyro_b / 3600.0) ** 2
     white = np.diag([(arw / 60.0) ** 2 * rate_hz * m.mean_factor[0] for m in means])
-    inverse = np.linalg.inv(white + drift)
+    since_power_on_s = (reference_ns - EPOCH_NS) / 1e9
+    walk = _walk_window_covariance(start + since_power_on_s, end + since_power_on_s)
     bias, scale = np.empty(3), np.empty(3)
     for axis in range(3):
+        # K in °/h/√h: the walk's variance grows by (K/3600)²/3600 (°/s)² per second.
+        walk_dps2_per_s = (walk_dph_rthr[axis] / 3600.0) ** 2 / 3600.0
+        inverse = np.linalg.inv(white + drift + walk_dps2_per_s * walk)
         on_axis = np.abs(inputs[:, axis]) > 0.5 * np.linalg.norm(inputs, axis=1)
         magnitudes = np.unique(np.round(np.abs(inputs[on_axis, axis])))
         columns = [np.ones(len(means)), inputs[:, 0], inputs[:, 1], inputs[:, 2]]
@@ -160,8 +185,14 @@ def run_campaign(seed: int, procedure: Procedure) -> dict[str, Any]:
         for name, check in result.checks.items():
             checks[name] += 1
             trips[name] += not check.passed
+        walk = world.truth.gyro.rate_random_walk_dph_rthr
         bias_lim, scale_lim = noise_limit(
-            result, station.latitude_deg, rate_hz, noise["arw"], noise["gyro_b"]
+            result,
+            station.latitude_deg,
+            rate_hz,
+            noise["arw"],
+            noise["gyro_b"],
+            np.array([walk.x, walk.y, walk.z]),
         )
         efficiency["gyro.bias_dph"] += list(result.gyro_sigma.bias_dph / bias_lim)
         efficiency["gyro.scale_factor_ppm"] += list(result.gyro_sigma.scale_factor_ppm / scale_lim)
