@@ -82,8 +82,11 @@ class RealClock:
         if wake is None:
             await asyncio.sleep(real_s)
             return
+        # asyncio.timeout, not wait_for: on Python 3.11 wait_for can swallow a cancellation (Ctrl-C, a
+        # stop) that arrives as the wake-up does, and the sleeper would carry on.
         with contextlib.suppress(TimeoutError):
-            await asyncio.wait_for(wake.wait(), real_s)
+            async with asyncio.timeout(real_s):
+                await wake.wait()
 
     async def sleep_until(self, t_ns: int, *, wake: asyncio.Event | None = None) -> None:
         await self.sleep((t_ns - self.now_ns()) / NS_PER_S, wake=wake)

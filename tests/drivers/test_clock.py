@@ -148,3 +148,22 @@ async def test_a_cancelled_real_timer_stops_even_if_its_task_swallows_the_cancel
     timer.cancel()
     await asyncio.sleep(0.2)
     assert len(runs) == 1, "the timer ran again after it was cancelled"
+
+
+async def test_a_real_sleep_cancelled_as_it_is_woken_is_cancelled() -> None:
+    # A stop (Ctrl-C) that lands in the same loop turn as the wake-up must still stop the sleeper.
+    clock = RealClock()
+    wake = asyncio.Event()
+    woke: list[bool] = []
+
+    async def sleeper() -> None:
+        await clock.sleep(10.0, wake=wake)
+        woke.append(True)
+
+    task = asyncio.get_running_loop().create_task(sleeper())
+    await asyncio.sleep(0)
+    wake.set()
+    task.cancel()
+    with pytest.raises(asyncio.CancelledError):
+        await task
+    assert not woke
