@@ -22,6 +22,7 @@ directory), so a kill leaves either the old file or the new one. JSON written by
 
 from __future__ import annotations
 
+import contextlib
 import os
 from dataclasses import dataclass
 from pathlib import Path
@@ -68,6 +69,10 @@ class CampaignDir:
     @property
     def report(self) -> Path:
         return self.root / "report.html"
+
+    @property
+    def web_token(self) -> Path:
+        return self.root / "web.token"
 
     @property
     def truth(self) -> Path:
@@ -139,6 +144,19 @@ def write_atomic(path: Path, text: str) -> None:
         f.flush()
         os.fsync(f.fileno())
     os.replace(tmp, path)
+    fsync_dir(path.parent)
+
+
+def write_secret(path: Path, text: str) -> None:
+    """``text`` in a new file only its owner may read or write (mode 0600 from its creation, so that it
+    is never readable by others, not even for an instant); an older file is replaced."""
+    with contextlib.suppress(FileNotFoundError):
+        path.unlink()
+    fd = os.open(path, os.O_WRONLY | os.O_CREAT | os.O_EXCL, 0o600)
+    with os.fdopen(fd, "w", encoding="utf-8") as f:
+        f.write(text)
+        f.flush()
+        os.fsync(f.fileno())
     fsync_dir(path.parent)
 
 

@@ -8,16 +8,23 @@ and maps that to an exit code (the table of ``drivers.errors``, docs/commands.md
 from __future__ import annotations
 
 import argparse
+import contextlib
 import logging
 import sys
 import traceback
-from collections.abc import Callable, Sequence
+from collections.abc import Callable, Iterator, Sequence
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 from drivers.errors import ExitCode, FogcalError, UsageError
 from orchestrator.outcome import Ending, Outcome
 
+if TYPE_CHECKING:
+    from orchestrator.web.bind import Listener
+
 log = logging.getLogger("fogcal")
+# fogcal serve's port when --web is not given.
+SERVE_DEFAULT_PORT = 8470
 
 
 def _existing_file(text: str) -> Path:
@@ -99,10 +106,37 @@ def _campaign_ended(outcome: Outcome) -> ExitCode:
     return code
 
 
+def _add_web_option(p: argparse.ArgumentParser) -> None:
+    p.add_argument(
+        "--web",
+        metavar="[HOST:]PORT",
+        help="serve the web console there while the campaign runs (HOST default 127.0.0.1; on any other "
+        "address a token is needed, docs/web-console.md)",
+    )
+
+
+@contextlib.contextmanager
+def _web_listener(text: str | None) -> Iterator[Listener | None]:
+    """The console's socket, bound before anything else: a bad ``--web`` or a port in use is refused
+    before the command does anything."""
+    if text is None:
+        yield None
+        return
+    from orchestrator.web.bind import open_listener
+
+    listener = open_listener(text)
+    try:
+        yield listener
+    finally:
+        listener.close()
+
+
 def _cmd_run(args: argparse.Namespace) -> int:
     from orchestrator.commands import run_campaign
 
-    outcome = run_campaign(station_path=args.station, procedure=args.procedure, out_dir=args.out)
+    outcome = run_campaign(
+        station_path=args.station, procedure=args.procedure, out_dir=args.out, web=args.web_listener
+    )
     return _campaign_ended(outcome)
 
 
@@ -122,6 +156,7 @@ def _cmd_dry_run(args: argparse.Namespace) -> int:
         lab_timing=args.lab_timing,
         table_profile=args.table_profile or DEFAULT_TABLE_PROFILE,
         imu_layout=args.imu_layout or SIMULATED_LAYOUT,
+        web=args.web_listener,
     )
     return _campaign_ended(outcome)
 
@@ -139,10 +174,18 @@ def _cmd_resume(args: argparse.Namespace) -> int:
             # Only a dry-run loads the simulators.
             from orchestrator.simlab import resume_dry_run
 
-            outcome = resume_dry_run(campaign, journal)
+            outcome = resume_dry_run(campaign, journal, web=args.web_listener)
         else:
-            outcome = resume_lab_run(campaign, journal)
+            outcome = resume_lab_run(campaign, journal, web=args.web_listener)
     return _campaign_ended(outcome)
+
+
+def _cmd_serve(args: argparse.Namespace) -> int:
+    from orchestrator.commands import serve_campaign
+
+    serve_campaign(args.dir, args.web_listener)
+    print("fogcal serve: stopped", file=sys.stderr)
+    return ExitCode.OK
 
 
 def _cmd_status(args: argparse.Namespace) -> int:
@@ -272,6 +315,7 @@ def build_parser() -> argparse.ArgumentParser:
         help="procedure file or built-in name (default: full_temperature_tripartite)",
     )
     p.add_argument("--out", required=True, type=Path, help="campaign directory to create")
+    _add_web_option(p)
 
     p = add("dry-run", _cmd_dry_run, "Rehearse a campaign against the simulated lab on a virtual clock.")
     p.add_argument(
@@ -293,9 +337,10 @@ def build_parser() -> argparse.ArgumentParser:
     )
     p.add_argument(
         "--operator",
-        choices=("auto", "prompt"),
+        choices=("auto", "prompt", "web"),
         default="auto",
-        help="auto: the simulated fixture flips itself; prompt: you confirm each flip at the terminal",
+        help="auto: the simulated fixture flips itself; prompt: you confirm each flip at the terminal; "
+        "web: you confirm each flip in the web console (--web, default a free port on 127.0.0.1)",
     )
     _add_chamber_option(p)
     p.add_argument(
@@ -306,10 +351,22 @@ def build_parser() -> argparse.ArgumentParser:
     )
     _add_table_profile_option(p)
     _add_imu_layout_option(p)
+    _add_web_option(p)
 
     p = add("resume", _cmd_resume, "Resume an interrupted campaign where it stopped.")
     p.add_argument("dir", type=_existing_dir, help="campaign directory")
     p.add_argument("--remeasure", type=int, metavar="POINT", help="measure completed point POINT again")
+    _add_web_option(p)
+
+    p = add("serve", _cmd_serve, "Serve a read-only web console of a campaign directory, running or done.")
+    p.add_argument("dir", type=_existing_dir, help="campaign directory")
+    p.add_argument(
+        "--web",
+        metavar="[HOST:]PORT",
+        default=f"{SERVE_DEFAULT_PORT}",
+        help=f"where to listen (default: 127.0.0.1:{SERVE_DEFAULT_PORT}; on any other address a token "
+        "is needed, docs/web-console.md)",
+    )
 
     p = add("status", _cmd_status, "Show a campaign's progress.")
     p.add_argument("dir", type=_existing_dir, help="campaign directory")
@@ -389,7 +446,8 @@ def main(argv: Sequence[str] | None = None) -> int:
     args = parser.parse_args(argv)
     handler: Callable[[argparse.Namespace], int] = args.handler
     try:
-        return handler(args)
+        with _web_listener(getattr(args, "web", None)) as args.web_listener:
+            return handler(args)
     except FogcalError as exc:
         if exc.exit_code is ExitCode.INTERNAL:
             return _internal_error(args, exc)

@@ -9,6 +9,7 @@ from __future__ import annotations
 import asyncio
 import contextlib
 import hashlib
+import itertools
 import json
 import logging
 import signal
@@ -59,9 +60,14 @@ from orchestrator.engine import (
 )
 from orchestrator.journal import Event, Journal
 from orchestrator.logs import log_to_file, module_warnings_to
-from orchestrator.outcome import Outcome
+from orchestrator.outcome import Ending, Outcome
 from orchestrator.terminal_operator import TerminalOperator
 from orchestrator.view import View, make_view
+from orchestrator.web.bind import DEFAULT_HOST, Bind, Listener
+from orchestrator.web.live import LiveConsole
+from orchestrator.web.operator import WebOperator
+from orchestrator.web.server import Console
+from orchestrator.web.state import CampaignInfo, journal_state
 from procedures.estimate.earth import normal_gravity_mps2
 from procedures.estimate.segment import StationInfo
 from procedures.measure.limits import check_against_station
@@ -281,6 +287,12 @@ def terminal_operator(section: Mapping[str, Any], context: DriverContext) -> Ope
     return TerminalOperator(operator_name=op.name)
 
 
+def web_operator(section: Mapping[str, Any], context: DriverContext) -> Operator:
+    """``fogcal.operators`` ``web``: a person answers each prompt in the web console's page."""
+    op = context.validate(TerminalOperatorConfig, {**section, "kind": "terminal"})
+    return WebOperator(operator_name=op.name)
+
+
 def build_device(
     station: Station, kind: Kind, clock: Clock, *, read_policy: ReadPolicy = LAB_READ_POLICY
 ) -> tuple[Any, list[LinkCounters]]:
@@ -398,9 +410,16 @@ def load_campaign_dir(campaign_dir: Path) -> Campaign:
 # -- running -------------------------------------------------------------------------------------------
 
 
-async def _run_with_pauses(engine: Engine, operator: Operator, journal: Journal, view: View) -> EngineResult:
-    """Run the engine; at a pause (a device fault, a soak that timed out, a full disk) wait for a person
-    at the terminal, then go on in this process, or end the run as resumable (docs/faults.md)."""
+async def _run_with_pauses(
+    engine: Engine,
+    wait_at_pause: Callable[[str], Awaitable[bool]],
+    journal: Journal,
+    view: View,
+    where: str,
+) -> EngineResult:
+    """Run the engine; at a pause (a device fault, a soak that timed out, a full disk, a pause asked for
+    in the web console) wait for a person, at the terminal or in the console, then go on in this
+    process, or end the run as resumable (docs/faults.md)."""
     reset_table_fault = False
     while True:
         try:
@@ -409,11 +428,11 @@ async def _run_with_pauses(engine: Engine, operator: Operator, journal: Journal,
             raise
         except CampaignStopped as exc:
             with view.aside():
-                go_on = await operator.wait_at_pause(str(exc))
+                go_on = await wait_at_pause(str(exc))
             if not go_on:
                 raise
             journal.log_event(
-                engine.clock.now_ns(), "info", {"message": f"continued at the terminal after a pause: {exc}"}
+                engine.clock.now_ns(), "info", {"message": f"continued {where} after a pause: {exc}"}
             )
             view.message(f"continuing after the pause: {exc}")
             reset_table_fault = True
@@ -427,17 +446,32 @@ async def run_engine(
     on_started: Callable[[], Awaitable[None]] | None = None,
     on_step: Callable[[Step], None] | None = None,
     timing: EngineTiming = LAB_TIMING,
+    web: Listener | None = None,
+    web_operator: WebOperator | None = None,
 ) -> Outcome:
-    """Connect, run the engine, close: how the campaign ended (completed, or stopped and why)."""
+    """Connect, run the engine, close: how the campaign ended (completed, or stopped and why). ``web``:
+    the web console's socket; ``web_operator``: the person who answers prompts in it (by default the
+    station's operator if it is one). A web operator without a socket gets a console on a free local
+    port."""
     plan = build_plan(campaign.procedure)
     view = make_view(plan)
+    operator = device_set.devices.operator
+    web_person = web_operator or (operator if isinstance(operator, WebOperator) else None)
+    if web is None and web_person is not None:
+        web = Listener(Bind(DEFAULT_HOST, 0))
+    console: LiveConsole | None = None
+    if web is not None:
+        info = CampaignInfo(
+            campaign.dir, campaign.procedure.name, campaign.station.name, bool(journal.meta()["dry_run"])
+        )
+        console = LiveConsole(web, info, plan, journal, operator=web_person, say=_say)
+        view = console.wrap(view)
     loop = asyncio.get_running_loop()
     task = asyncio.current_task()
     assert task is not None
     stop_reason: list[str] = []
 
-    def on_signal(signum: int) -> None:
-        name = signal.Signals(signum).name
+    def stop(name: str) -> None:
         if stop_reason:
             # A second Ctrl-C must not cut the safe stop short.
             print(f"fogcal: {name}: already stopping; bringing the hardware to a safe state", file=sys.stderr)
@@ -445,6 +479,9 @@ async def run_engine(
         stop_reason.append(name)
         engine.request_stop(name)
         task.cancel()
+
+    def on_signal(signum: int) -> None:
+        stop(signal.Signals(signum).name)
 
     engine = Engine(
         procedure=campaign.procedure,
@@ -463,31 +500,59 @@ async def run_engine(
         on_step=on_step,
         timing=timing,
     )
+    wait_at_pause, where = operator.wait_at_pause, "at the terminal"
+    if console is not None:
+        console.attach(table=lambda: engine.last_table, pause=engine.request_pause, stop=stop)
+        wait_at_pause, where = console.wait_at_pause, "in the web console"
     for signum in (signal.SIGINT, signal.SIGTERM):
         loop.add_signal_handler(signum, on_signal, signum)
+    ending = {"ending": "error", "text": "the campaign ended on an error: see fogcal.log"}
     with module_warnings_to(view.note):
         try:
+            if console is not None:
+                await console.start()
             try:
                 await device_set.connect()
             except (ModbusError, TableError, OSError) as exc:
                 raise CampaignStopped(f"cannot reach the station's devices: {exc}") from exc
             if on_started is not None:
                 await on_started()
-            result = await _run_with_pauses(engine, device_set.devices.operator, journal, view)
+            result = await _run_with_pauses(engine, wait_at_pause, journal, view, where)
+            assert result.calibration_path is not None
+            outcome = Outcome.completed(campaign.dir, result.calibration_path, result.failures)
+            ending = _console_ending(outcome)
         except CampaignStopped as exc:
             log.warning("stopped: %s", exc)
-            return Outcome.stopped(campaign.dir, exc.one_line())
+            outcome = Outcome.stopped(campaign.dir, exc.one_line())
+            ending = _console_ending(outcome)
         except asyncio.CancelledError:
             why = stop_reason[0] if stop_reason else "cancelled"
             log.warning("stopped by %s", why)
-            return Outcome.stopped(campaign.dir, f"interrupted by {why}")
+            outcome = Outcome.stopped(campaign.dir, f"interrupted by {why}")
+            ending = _console_ending(outcome)
         finally:
             for signum in (signal.SIGINT, signal.SIGTERM):
                 loop.remove_signal_handler(signum)
             await device_set.close()
             view.close()
-    assert result.calibration_path is not None
-    return Outcome.completed(campaign.dir, result.calibration_path, result.failures)
+            if console is not None:
+                await console.close(ending)
+    return outcome
+
+
+def _say(line: str) -> None:
+    print(f"fogcal: {line}", file=sys.stderr, flush=True)
+
+
+def _console_ending(outcome: Outcome) -> dict[str, Any]:
+    """The web console's final event: how the campaign ended, in the words of the command's last line."""
+    if outcome.ending is Ending.STOPPED:
+        text = f"stopped: {outcome.reason}; resume with: fogcal resume {outcome.directory}"
+    elif outcome.failures:
+        text = "complete, quality checks failed: " + "; ".join(outcome.failures)
+    else:
+        text = "complete: the report is written as this fogcal exits; fogcal serve DIR shows it"
+    return {"ending": outcome.ending.value, "text": text}
 
 
 def prepare_new_campaign(
@@ -501,7 +566,9 @@ def prepare_new_campaign(
     return Campaign(out_dir, procedure_text, station_text, procedure, station)
 
 
-def run_campaign(*, station_path: Path, procedure: str, out_dir: Path) -> Outcome:
+def run_campaign(
+    *, station_path: Path, procedure: str, out_dir: Path, web: Listener | None = None
+) -> Outcome:
     procedure_path = resolve_procedure_path(procedure)
     campaign = prepare_new_campaign(out_dir, procedure_path, read_text(station_path), station_path)
     clock = RealClock(speed=campaign.station.clock_speed)
@@ -522,7 +589,7 @@ def run_campaign(*, station_path: Path, procedure: str, out_dir: Path) -> Outcom
     )
 
     async def main() -> Outcome:
-        return await run_engine(campaign, journal, device_set)
+        return await run_engine(campaign, journal, device_set, web=web)
 
     try:
         return eventloop.run(main())
@@ -555,13 +622,13 @@ def open_campaign_for_resume(
     return campaign, journal
 
 
-def resume_lab_run(campaign: Campaign, journal: Journal) -> Outcome:
+def resume_lab_run(campaign: Campaign, journal: Journal, *, web: Listener | None = None) -> Outcome:
     """``fogcal resume DIR`` of a lab run: reconnect to the station, on a clock that never runs back."""
     speed = campaign.station.clock_speed
     clock = RealClock(offset_ns=max(0, journal.last_time_ns() - RealClock().now_ns()), speed=speed)
 
     async def main() -> Outcome:
-        return await run_engine(campaign, journal, build_devices(campaign.station, clock))
+        return await run_engine(campaign, journal, build_devices(campaign.station, clock), web=web)
 
     return eventloop.run(main())
 
@@ -589,6 +656,41 @@ def campaign_status(campaign_dir: Path) -> list[str]:
             lines.append(f"point {index}: {temperature}, quality {verdict}")
         lines.extend(f"event: {describe_event(event)}" for event in journal.events()[-5:])
     return lines
+
+
+def serve_campaign(campaign_dir: Path, listener: Listener) -> None:
+    """``fogcal serve DIR``: a read-only console of the campaign directory until SIGINT or SIGTERM. It
+    reads the journal (as ``fogcal status`` does) and the report; it writes only ``web.token``."""
+    campaign = load_campaign_dir(campaign_dir)
+    plan = build_plan(campaign.procedure)
+
+    async def main() -> None:
+        stop = asyncio.Event()
+        loop = asyncio.get_running_loop()
+        for signum in (signal.SIGINT, signal.SIGTERM):
+            loop.add_signal_handler(signum, stop.set)
+        with Journal.open(campaign_dir) as journal:
+            info = CampaignInfo(
+                campaign_dir, campaign.procedure.name, campaign.station.name, bool(journal.meta()["dry_run"])
+            )
+            revision = itertools.count()
+            console = Console(
+                listener,
+                campaign_dir,
+                lambda: journal_state(info, plan, journal),
+                # Another process writes the journal: each push period reads it again.
+                lambda: next(revision),
+                say=_say,
+            )
+            try:
+                await console.start()
+                await stop.wait()
+            finally:
+                await console.close()
+                for signum in (signal.SIGINT, signal.SIGTERM):
+                    loop.remove_signal_handler(signum)
+
+    eventloop.run(main())
 
 
 def describe_event(event: Event) -> str:

@@ -394,6 +394,16 @@ class Engine:
         self._stop_requested = reason
         self._wake.set()
 
+    def request_pause(self, reason: str) -> None:
+        """A person asked for a pause (the web console): at the next wait the campaign stops safely, as at
+        any pause, and the runner waits for that person to go on or stop."""
+        self._set_fault(CampaignStopped(reason))
+
+    @property
+    def last_table(self) -> TableState | None:
+        """The table's latest poll (the web console shows it)."""
+        return self._last_table
+
     def _set_fault(self, fault: CampaignStopped) -> None:
         # The first fault is the one reported; it also ends the engine's current wait.
         if self._fault is None:

@@ -51,6 +51,8 @@ from orchestrator.engine import LAB_TIMING, EngineTiming
 from orchestrator.journal import Journal
 from orchestrator.outcome import Outcome
 from orchestrator.terminal_operator import TerminalOperator
+from orchestrator.web.bind import Listener
+from orchestrator.web.operator import WebOperator
 from procedures.measure.limits import check_against_station
 from procedures.measure.plan import Step, build_plan
 from simulators.faults import FaultPlan
@@ -67,7 +69,7 @@ DRY_RUN_MAX_STEP_S = 60.0
 DRY_RUN_TIMING = EngineTiming(check_s=60.0, tail_looks_s=(15.0, 4.0))
 LAB_TIMING_EVENT = "lab_timing"
 DEFAULT_EPOCH = "2026-01-01T00:00:00Z"
-OPERATOR_MODES = ("auto", "prompt")
+OPERATOR_MODES = ("auto", "prompt", "web")
 
 
 def parse_epoch(text: str) -> int:
@@ -260,20 +262,21 @@ def _new_lab(
 
 
 class PromptedFixture:
-    """``--operator prompt``: a person confirms each flip, then the simulated fixture takes it."""
+    """``--operator prompt`` or ``web``: a person confirms each flip (at the terminal or in the web
+    console), then the simulated fixture takes it."""
 
-    def __init__(self, fixture: FixtureOperator) -> None:
-        self._terminal = TerminalOperator(operator_name="dry-run operator")
+    def __init__(self, fixture: FixtureOperator, person: TerminalOperator | WebOperator) -> None:
+        self._person = person
         self._fixture = fixture
 
     async def request_pose(self, request: PoseRequest) -> OperatorResponse:
-        answer = await self._terminal.request_pose(request)
+        answer = await self._person.request_pose(request)
         if answer.response != "done":
             return answer
         return await self._fixture.request_pose(request)
 
     async def wait_at_pause(self, reason: str) -> bool:
-        return await self._terminal.wait_at_pause(reason)
+        return await self._person.wait_at_pause(reason)
 
     async def close(self) -> None:
         await self._fixture.close()
@@ -285,9 +288,15 @@ def _station_model(lab: SimLab, text_name: str) -> tuple[Station, str]:
     return validate_data(Station, station_dict, text_name), text
 
 
-def _operator_for(lab: SimLab, mode: str) -> Operator:
+def _operator_for(lab: SimLab, mode: str) -> tuple[Operator, WebOperator | None]:
+    """The dry-run's operator, and the person of the web console if it is one."""
     fixture = FixtureOperator("127.0.0.1", lab.fixture_port)
-    return fixture if mode == "auto" else PromptedFixture(fixture)
+    if mode == "auto":
+        return fixture, None
+    if mode == "web":
+        person = WebOperator(operator_name="dry-run operator")
+        return PromptedFixture(fixture, person), person
+    return PromptedFixture(fixture, TerminalOperator(operator_name="dry-run operator")), None
 
 
 def write_truth_at_points(campaign_dir: Path, lab: SimLab, journal: Journal) -> None:
@@ -321,11 +330,13 @@ async def _run_dry(
     wrap_operator: Callable[[Operator], Operator] | None = None,
     *,
     lab_timing: bool = False,
+    web: Listener | None = None,
 ) -> Outcome:
     """Run the engine against a started lab; the station is the lab's, its ports and pty of this run.
-    ``lab_timing``: the drivers and the engine as in a lab, the IMU's bytes late by a latency."""
+    ``lab_timing``: the drivers and the engine as in a lab, the IMU's bytes late by a latency. ``web``:
+    the web console's socket."""
     station, _ = _station_model(lab, str(CampaignDir(campaign.dir).station))
-    operator = _operator_for(lab, operator_mode)
+    operator, web_person = _operator_for(lab, operator_mode)
     if wrap_operator is not None:
         operator = wrap_operator(operator)
     read_policy = LAB_READ_POLICY if lab_timing else BARRIER_READ_POLICY
@@ -338,7 +349,15 @@ async def _run_dry(
     scheduler = FaultScheduler(lab, clock, faults.scheduled if faults else ())
     timing = LAB_TIMING if lab_timing else DRY_RUN_TIMING
     try:
-        outcome = await run_engine(live, journal, devices, on_step=scheduler.on_step, timing=timing)
+        outcome = await run_engine(
+            live,
+            journal,
+            devices,
+            on_step=scheduler.on_step,
+            timing=timing,
+            web=web,
+            web_operator=web_person,
+        )
     finally:
         scheduler.cancel()
     write_truth_at_points(campaign.dir, lab, journal)
@@ -365,13 +384,15 @@ def run_dry_campaign(
     lab_timing: bool = False,
     table_profile: str = DEFAULT_TABLE_PROFILE,
     imu_layout: str = SIMULATED_LAYOUT,
+    web: Listener | None = None,
 ) -> Outcome:
     """A dry-run campaign in ``out_dir``: how it ended; bad input raises before anything is sent to the
     lab. ``on_lab`` sees the simulated lab after the run, before its servers stop (e.g.
     ``lab.table.command_log``); ``wrap_operator`` may stand in for the person (e.g. one who answers a
     pause); ``chamber`` is the simulated chamber's protocol (``modbus``: a Watlow F4T, ``espec_p300``);
     ``lab_timing`` runs the lab's timing (``--lab-timing``); ``table_profile`` is the simulated table's,
-    ``imu_layout`` the simulated IMU's frame layout (sent at the truth's ``rate_hz``)."""
+    ``imu_layout`` the simulated IMU's frame layout (sent at the truth's ``rate_hz``); ``web``: the web
+    console's socket (``--web``)."""
     if operator not in OPERATOR_MODES:
         raise UsageError(f"--operator {operator!r}: allowed: {', '.join(OPERATOR_MODES)}")
     _check_chamber(chamber)
@@ -418,7 +439,15 @@ def run_dry_campaign(
                 )
             try:
                 return await _run_dry(
-                    campaign, journal, lab, clock, operator, faults, wrap_operator, lab_timing=lab_timing
+                    campaign,
+                    journal,
+                    lab,
+                    clock,
+                    operator,
+                    faults,
+                    wrap_operator,
+                    lab_timing=lab_timing,
+                    web=web,
                 )
             finally:
                 journal.close()
@@ -444,6 +473,7 @@ def dry_run(
     lab_timing: bool = False,
     table_profile: str = DEFAULT_TABLE_PROFILE,
     imu_layout: str = SIMULATED_LAYOUT,
+    web: Listener | None = None,
 ) -> Outcome:
     """``fogcal dry-run``."""
     truth = load_truth(truth_path) if truth_path is not None else None
@@ -458,6 +488,7 @@ def dry_run(
         lab_timing=lab_timing,
         table_profile=table_profile,
         imu_layout=imu_layout,
+        web=web,
     )
 
 
@@ -470,7 +501,9 @@ def _last_pose(campaign: Campaign, journal: Journal) -> str | None:
     return pose
 
 
-def resume_dry_run(campaign: Campaign, journal: Journal, *, faults: LabFaults | None = None) -> Outcome:
+def resume_dry_run(
+    campaign: Campaign, journal: Journal, *, faults: LabFaults | None = None, web: Listener | None = None
+) -> Outcome:
     """Restart the simulators from the recorded truth and seed, on a clock continuing the journal's."""
     check_scheduled_faults(faults, build_plan(campaign.procedure))
     meta = journal.meta()
@@ -504,7 +537,9 @@ def resume_dry_run(campaign: Campaign, journal: Journal, *, faults: LabFaults | 
         )
         await lab.start()
         try:
-            return await _run_dry(campaign, journal, lab, clock, "auto", faults, lab_timing=lab_timing)
+            return await _run_dry(
+                campaign, journal, lab, clock, "auto", faults, lab_timing=lab_timing, web=web
+            )
         finally:
             await lab.stop()
 

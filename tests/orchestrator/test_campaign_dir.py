@@ -47,6 +47,7 @@ def test_the_object_names_every_documented_file() -> None:
         "report.html",
         "truth.yaml",
         "truth_at_points.json",
+        "web.token",
     }
     assert folder_names == {"data", "incomplete", "superseded"}
     documented = (ROOT / "docs" / "campaign-directory.md").read_text(encoding="utf-8")

@@ -84,7 +84,7 @@ def test_an_unknown_operator_kind_is_refused_with_the_kinds_installed(
     station = tmp_path / "station.yaml"
     station.write_text(OLD_STATION.read_text().replace("kind: terminal", "kind: robot"))
     assert main(["check", "--procedure", "quick", "--station", str(station)]) == 2
-    assert "operator.kind: allowed: command, fixture, terminal (got 'robot')" in capsys.readouterr().err
+    assert "operator.kind: allowed: command, fixture, terminal, web (got 'robot')" in capsys.readouterr().err
 
 
 @needs_plugin
