@@ -64,7 +64,7 @@ BUILTIN_DRIVERS: dict[Kind, tuple[str, ...]] = {
     "chamber": ("modbus", "espec_p300"),
     "table": ("modbus",),
     "imu": ("frames",),
-    "operator": ("terminal", "command", "fixture"),
+    "operator": ("terminal", "command", "fixture", "web"),
 }
 
 
@@ -423,6 +423,12 @@ class TerminalOperator(_OperatorBase):
     kind: Literal["terminal"]
 
 
+class WebOperator(_OperatorBase):
+    """A person confirms each pose in the web console's page (docs/web-console.md)."""
+
+    kind: Literal["web"]
+
+
 class CommandOperator(_OperatorBase):
     """A program changes the pose: ``argv`` run with every "{pose}" replaced (e.g. ``+X``), no shell."""
 
@@ -489,6 +495,7 @@ class Station(StrictModel):
         Annotated[TerminalOperator, Tag("terminal")]
         | Annotated[CommandOperator, Tag("command")]
         | Annotated[FixtureOperator, Tag("fixture")]
+        | Annotated[WebOperator, Tag("web")]
         | Annotated[PluginOperator, Tag("plugin")],
         _driver_tag("operator", "kind", None),
     ]

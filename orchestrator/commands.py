@@ -46,6 +46,7 @@ from drivers.station import FixtureOperator as FixtureOperatorConfig
 from drivers.station import Imu as ImuConfig
 from drivers.station import Table as TableConfig
 from drivers.station import TerminalOperator as TerminalOperatorConfig
+from drivers.station import WebOperator as WebOperatorConfig
 from drivers.table import ModbusRateTable, RateTable, TableError
 from orchestrator import eventloop
 from orchestrator.campaign_dir import CampaignDir, write_atomic
@@ -289,7 +290,7 @@ def terminal_operator(section: Mapping[str, Any], context: DriverContext) -> Ope
 
 def web_operator(section: Mapping[str, Any], context: DriverContext) -> Operator:
     """``fogcal.operators`` ``web``: a person answers each prompt in the web console's page."""
-    op = context.validate(TerminalOperatorConfig, {**section, "kind": "terminal"})
+    op = context.validate(WebOperatorConfig, section)
     return WebOperator(operator_name=op.name)
 
 

@@ -1,6 +1,6 @@
 """``fogcal serve DIR`` beside the process that runs the campaign: the same step count as ``fogcal
-status``; the running campaign's own console stops it; bad ``--web`` values and a port in use are one
-line and exit 2, before anything is written."""
+status``; the running campaign's own console pauses, resumes and stops it; bad ``--web`` values and a
+port in use are one line and exit 2, before anything is written."""
 
 from __future__ import annotations
 
@@ -11,13 +11,16 @@ import subprocess
 import sys
 import time
 import urllib.error
+import urllib.parse
 import urllib.request
+from collections.abc import Callable
 from pathlib import Path
 
 import pytest
 
 from orchestrator.campaign_dir import CampaignDir
 from orchestrator.cli import main
+from orchestrator.journal import Journal
 from tests.orchestrator.web_campaign import console_process
 
 STATE_TIMEOUT_S = 60.0
@@ -49,20 +52,13 @@ def status_steps(directory: Path) -> tuple[int, int]:
     return int(match.group(1)), int(match.group(2))
 
 
-def test_serve_shows_the_step_count_of_status_on_a_running_campaign(tmp_path: Path) -> None:
+def test_serve_agrees_with_status_and_the_live_console_pauses_resumes_stops(tmp_path: Path) -> None:
     out = tmp_path / "campaign"
     run = ["dry-run", "--procedure", "quick", "--operator", "web", "--web", "127.0.0.1:0", "--out", str(out)]
     with console_process(run, tmp_path) as campaign:
         # The campaign waits at its first flip, with the virtual clock stopped: a fixed point to compare.
         url = campaign.url
-        for _ in range(int(STATE_TIMEOUT_S / 0.1)):
-            live = get_state(url)
-            if live["prompt"] is not None and live["prompt"]["awaiting"]:
-                break
-            assert campaign.process.poll() is None, "".join(campaign.stderr_lines)
-            time.sleep(0.1)
-        else:
-            pytest.fail("no prompt awaited")
+        live = wait_for(url, lambda s: s["prompt"] is not None and s["prompt"]["awaiting"])
         with console_process(["serve", str(out), "--web", "127.0.0.1:0"], tmp_path) as served:
             state = get_state(served.url)
             steps = status_steps(out)
@@ -76,9 +72,32 @@ def test_serve_shows_the_step_count_of_status_on_a_running_campaign(tmp_path: Pa
             served.process.terminate()
             assert served.wait(30) == 0
         assert not CampaignDir(out).web_token.exists()
+        # Pause: asked for at the prompt, it takes effect at the engine's next wait, after the flip.
+        prompt_id = live["prompt"]["id"]
+        assert post(url, "api/pause") == 200
+        assert post(url, f"api/prompts/{urllib.parse.quote(prompt_id, safe='')}/confirm") == 200
+        paused = wait_for(url, lambda s: s["control"]["paused"] is not None)
+        assert paused["control"]["paused"] == "paused at the web console"
+        # Resume goes on in this process: the interrupted flip is asked for again.
+        assert post(url, "api/resume") == 200
+        again = wait_for(url, lambda s: s["prompt"] is not None and s["prompt"]["awaiting"])
+        assert again["prompt"]["pose"] == live["prompt"]["pose"]
         assert post(url, "api/stop") == 200
         assert campaign.wait(60) == 3
     assert "Resume with: fogcal resume" in "".join(campaign.stderr_lines)
+    with Journal.open(out) as journal:
+        messages = [e.detail.get("message", "") for e in journal.events() if e.kind == "info"]
+    assert "continued in the web console after a pause: paused at the web console" in messages
+
+
+def wait_for(url: str, condition: Callable[[dict], bool]) -> dict:  # type: ignore[type-arg]
+    deadline = time.monotonic() + STATE_TIMEOUT_S
+    while time.monotonic() < deadline:
+        state = get_state(url)
+        if condition(state):
+            return state
+        time.sleep(0.1)
+    pytest.fail("the console's state never met the condition")
 
 
 @pytest.mark.parametrize("value", ["nonsense", "host:80", "127.0.0.1:70000", "127.0.0.1:", ":80x"])
