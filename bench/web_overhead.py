@@ -11,6 +11,7 @@ only reads.
 from __future__ import annotations
 
 import argparse
+import resource
 import statistics
 import subprocess
 import sys
@@ -28,8 +29,9 @@ DEFAULT_PAIRS = 3
 MAX_RATIO = 1.05
 
 
-def dry_run(procedure: str | None, web: bool) -> tuple[float, bytes]:
-    """Wall seconds of one ``fogcal dry-run`` and its calibration.json."""
+def dry_run(procedure: str | None, web: bool) -> tuple[float, float, bytes]:
+    """Wall and CPU seconds (user + system, the recorder process included) of one ``fogcal dry-run``, and
+    its calibration.json."""
     with tempfile.TemporaryDirectory(prefix="fogcal-web-bench-") as tmp:
         out = Path(tmp) / "c"
         command = [sys.executable, "-m", "orchestrator.cli", "dry-run", "--out", str(out)]
@@ -37,21 +39,28 @@ def dry_run(procedure: str | None, web: bool) -> tuple[float, bytes]:
             command += ["--procedure", procedure]
         if web:
             command += ["--web", "127.0.0.1:0"]
+        before = resource.getrusage(resource.RUSAGE_CHILDREN)
         start = time.perf_counter()
         subprocess.run(command, cwd=tmp, check=True, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
         elapsed_s = time.perf_counter() - start
-        return elapsed_s, (out / "calibration.json").read_bytes()
+        after = resource.getrusage(resource.RUSAGE_CHILDREN)
+        cpu_s = after.ru_utime - before.ru_utime + after.ru_stime - before.ru_stime
+        return elapsed_s, cpu_s, (out / "calibration.json").read_bytes()
 
 
 def compare(pairs: int, procedure: str | None) -> list[Result]:
     ratios = []
     for pair in range(pairs):
-        a_s, a_bytes = dry_run(procedure, web=False)
-        b_s, b_bytes = dry_run(procedure, web=True)
+        a_s, a_cpu_s, a_bytes = dry_run(procedure, web=False)
+        b_s, b_cpu_s, b_bytes = dry_run(procedure, web=True)
         if a_bytes != b_bytes:
             raise SystemExit("the dry-run with --web wrote another calibration.json (the console only reads)")
         ratios.append(b_s / a_s)
-        print(f"pair {pair + 1}: without {a_s:.1f} s, with --web {b_s:.1f} s, ratio {b_s / a_s:.3f}")
+        print(
+            f"pair {pair + 1}: without {a_s:.1f} s (CPU {a_cpu_s:.1f} s), with --web {b_s:.1f} s"
+            f" (CPU {b_cpu_s:.1f} s), ratio {b_s / a_s:.3f}",
+            flush=True,
+        )
     name = f"dry-run wall time, --web (no browser) / without (median of {pairs} alternating pairs)"
     return [Result.against(name, statistics.median(ratios), "ratio", f"<= {MAX_RATIO}")]
 

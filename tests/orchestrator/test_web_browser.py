@@ -50,6 +50,7 @@ def _browser(profile: Path):  # type: ignore[no-untyped-def]
     return webdriver.Chrome(options=options, service=Service(executable_path=CHROMEDRIVER))
 
 
+@pytest.mark.slow
 def test_quick_dry_run_answered_in_chromium(tmp_path: Path) -> None:
     from selenium.webdriver.common.by import By
 
