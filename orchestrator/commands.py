@@ -19,7 +19,7 @@ from dataclasses import dataclass, field
 from datetime import UTC, datetime
 from importlib.metadata import PackageNotFoundError, version
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 from drivers import plugins
 from drivers.chamber import Chamber, ModbusChamber
@@ -65,9 +65,7 @@ from orchestrator.outcome import Ending, Outcome
 from orchestrator.terminal_operator import TerminalOperator
 from orchestrator.view import View, make_view
 from orchestrator.web.bind import DEFAULT_HOST, Bind, Listener
-from orchestrator.web.live import LiveConsole
 from orchestrator.web.operator import WebOperator
-from orchestrator.web.server import Console
 from orchestrator.web.state import CampaignInfo, journal_state
 from procedures.estimate.earth import normal_gravity_mps2
 from procedures.estimate.segment import StationInfo
@@ -75,6 +73,9 @@ from procedures.measure.limits import check_against_station
 from procedures.measure.plan import Step, build_plan
 from procedures.measure.schema import Procedure, builtin_procedure_path, procedure_from_data
 from procedures.model.calibration_json import Calibration
+
+if TYPE_CHECKING:
+    from orchestrator.web.live import LiveConsole
 
 log = logging.getLogger("fogcal")
 
@@ -462,6 +463,9 @@ async def run_engine(
         web = Listener(Bind(DEFAULT_HOST, 0))
     console: LiveConsole | None = None
     if web is not None:
+        # aiohttp (about a second to import on this VM) only for a run that serves a console.
+        from orchestrator.web.live import LiveConsole
+
         info = CampaignInfo(
             campaign.dir, campaign.procedure.name, campaign.station.name, bool(journal.meta()["dry_run"])
         )
@@ -662,6 +666,8 @@ def campaign_status(campaign_dir: Path) -> list[str]:
 def serve_campaign(campaign_dir: Path, listener: Listener) -> None:
     """``fogcal serve DIR``: a read-only console of the campaign directory until SIGINT or SIGTERM. It
     reads the journal (as ``fogcal status`` does) and the report; it writes only ``web.token``."""
+    from orchestrator.web.server import Console
+
     campaign = load_campaign_dir(campaign_dir)
     plan = build_plan(campaign.procedure)
 
