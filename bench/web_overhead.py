@@ -50,19 +50,25 @@ def dry_run(procedure: str | None, web: bool) -> tuple[float, float, bytes]:
 
 def compare(pairs: int, procedure: str | None) -> list[Result]:
     ratios = []
+    cpu_ratios = []
     for pair in range(pairs):
         a_s, a_cpu_s, a_bytes = dry_run(procedure, web=False)
         b_s, b_cpu_s, b_bytes = dry_run(procedure, web=True)
         if a_bytes != b_bytes:
             raise SystemExit("the dry-run with --web wrote another calibration.json (the console only reads)")
         ratios.append(b_s / a_s)
+        cpu_ratios.append(b_cpu_s / a_cpu_s)
         print(
             f"pair {pair + 1}: without {a_s:.1f} s (CPU {a_cpu_s:.1f} s), with --web {b_s:.1f} s"
             f" (CPU {b_cpu_s:.1f} s), ratio {b_s / a_s:.3f}",
             flush=True,
         )
     name = f"dry-run wall time, --web (no browser) / without (median of {pairs} alternating pairs)"
-    return [Result.against(name, statistics.median(ratios), "ratio", f"<= {MAX_RATIO}")]
+    cpu_name = f"dry-run CPU time, --web (no browser) / without (median of {pairs} pairs)"
+    return [
+        Result.against(name, statistics.median(ratios), "ratio", f"<= {MAX_RATIO}"),
+        Result(cpu_name, statistics.median(cpu_ratios), "ratio"),
+    ]
 
 
 def run(quick: bool) -> list[Result]:
