@@ -148,7 +148,9 @@ class Console:
             if origin is not None and origin != f"{request.scheme}://{request.host}":
                 return _error(403, "a control request must come from the console's own page")
         response = await handler(request)
-        response.headers.update(SECURITY_HEADERS)
+        if not response.prepared:
+            # The event stream sent its headers (these among them) when it began.
+            response.headers.update(SECURITY_HEADERS)
         return response
 
     # -- reading ------------------------------------------------------------------------------------

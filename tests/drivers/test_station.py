@@ -177,7 +177,7 @@ E = EXAMPLE_TEXT
             "  kind: robot",
             63,
             "operator.kind",
-            "allowed: command, fixture, terminal (got 'robot')",
+            "allowed: command, fixture, terminal, web (got 'robot')",
         ),
         (
             "  profile: watlow_f4t",
