@@ -14,8 +14,10 @@ from pydantic import (
     ConfigDict,
     Discriminator,
     Field,
+    ModelWrapValidatorHandler,
     PrivateAttr,
     Tag,
+    ValidationError,
     ValidationInfo,
     field_validator,
     model_validator,
@@ -35,6 +37,7 @@ FiniteNonNegativeFloat = Annotated[float, Field(ge=0, allow_inf_nan=False)]
 TcpPort = Annotated[int, Field(ge=1, le=65535)]
 ModbusUnitId = Annotated[int, Field(ge=0, le=247)]
 Baudrate = Annotated[int, Field(gt=0)]
+LeverArmComponent = Annotated[float, Field(ge=-1.0, le=1.0, allow_inf_nan=False)]
 
 
 def _profile_reference(value: str, info: ValidationInfo, kind: str) -> str:
@@ -155,6 +158,9 @@ class ImuSection(StrictModel):
     # True when the IMU's cable runs off the table without a slip ring: then the table's
     # unwrapped angle must be bounded (table.limits.max_total_angle_deg).
     cabled: bool
+    # Where the unit's accelerometers sit from the fixture centre (m, unit axes), as the fixture's
+    # drawing says: the fit measures the lever arm, summary.json sets the two side by side.
+    lever_arm_m: tuple[LeverArmComponent, LeverArmComponent, LeverArmComponent] | None = None
 
     @field_validator("driver")
     @classmethod
@@ -462,6 +468,14 @@ class Uncertainty(StrictModel):
     time_base_ppm: FiniteNonNegativeFloat = 0.0
 
 
+ImuUnion = Annotated[
+    Annotated[Imu, Tag("frames")] | Annotated[PluginImu, Tag("plugin")],
+    _driver_tag("imu", "driver", "frames"),
+]
+# Units on one fixture: the hexahedron fixtures in use carry up to eight.
+MAX_UNITS = 8
+
+
 class Station(StrictModel):
     """A validated station file."""
 
@@ -470,10 +484,10 @@ class Station(StrictModel):
     height_m: Annotated[float, Field(ge=-500.0, le=9000.0)]
     # Measured local gravity; None: WGS-84 normal gravity from latitude and height.
     gravity_mps2: Annotated[float, Field(ge=9.7, le=9.9)] | None = None
-    imu: Annotated[
-        Annotated[Imu, Tag("frames")] | Annotated[PluginImu, Tag("plugin")],
-        _driver_tag("imu", "driver", "frames"),
-    ]
+    # The units under test: ``imus`` lists 1 to MAX_UNITS of them; ``imu`` is the older one-unit form and
+    # means a list of one. ``imus`` comes first so that a problem in its first unit is reported there.
+    imus: Annotated[list[ImuUnion], Field(min_length=1, max_length=MAX_UNITS)] | None = None
+    imu: ImuUnion
     chamber: Annotated[
         Annotated[Chamber, Tag("modbus")]
         | Annotated[Chamber, Tag("espec_p300")]
@@ -497,14 +511,47 @@ class Station(StrictModel):
     # --speed X`` says X, so that ``fogcal run`` keeps time with the simulated hardware.
     clock_speed: Annotated[float, Field(gt=0, le=10_000)] = 1.0
 
+    @model_validator(mode="wrap")
+    @classmethod
+    def _one_form_of_units(cls, data: Any, handler: ModelWrapValidatorHandler[Station]) -> Station:
+        """``imu`` or ``imus``, not both; with ``imus`` the first unit is also ``imu`` (what a one-unit
+        reader of the station, such as ``fogcal imu``, talks to), its problems reported once, at ``imus``."""
+        if not isinstance(data, dict) or "imus" not in data:
+            return handler(data)
+        if "imu" in data:
+            raise FieldValueError(("imus",), "give either imu (one unit) or imus (a list of units), not both")
+        units = data["imus"]
+        if not isinstance(units, list) or not units:
+            raise FieldValueError(("imus",), f"must list 1 to {MAX_UNITS} units (got {units!r})")
+        try:
+            return handler({**data, "imu": units[0]})
+        except ValidationError as exc:
+            errors = [e for e in exc.errors() if e["loc"][:1] != ("imu",)]
+            raise ValidationError.from_exception_data(exc.title, errors) from None  # type: ignore[arg-type]
+
+    @model_validator(mode="after")
+    def _units_distinct(self) -> Station:
+        serials = [unit.serial_number for unit in self.units]
+        for i, serial in enumerate(serials):
+            if serial in serials[:i]:
+                raise FieldValueError(
+                    ("imus", i, "serial_number"), f"{serial!r} is already a unit's: serials must differ"
+                )
+        return self
+
     @model_validator(mode="after")
     def _cabled_imu_bounds_the_table(self) -> Station:
-        if self.imu.cabled and self.table.limits.max_total_angle_deg is None:
+        if any(unit.cabled for unit in self.units) and self.table.limits.max_total_angle_deg is None:
             raise FieldValueError(
                 ("table", "limits", "max_total_angle_deg"),
                 "a cabled IMU (imu.cabled: true) needs a bound on the unwrapped table angle",
             )
         return self
+
+    @property
+    def units(self) -> tuple[Imu | PluginImu, ...]:
+        """Every unit under test, in the file's order (one for a station with ``imu:``)."""
+        return tuple(self.imus) if self.imus is not None else (self.imu,)
 
     # Where it was read from (file, the line of each key, its directory): a driver's factory reports
     # a problem in its section at its line.

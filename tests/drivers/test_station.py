@@ -5,9 +5,12 @@ from __future__ import annotations
 from pathlib import Path
 
 import pytest
+from hypothesis import HealthCheck, given, settings
+from hypothesis import strategies as st
 
 from drivers.config import ConfigError
 from drivers.station import (
+    MAX_UNITS,
     CanTransport,
     CommandOperator,
     EspecSerialTransport,
@@ -351,3 +354,65 @@ def test_a_table_over_rtu_with_the_plain_profile(tmp_path: Path) -> None:
 def test_a_station_without_a_table_profile_keeps_fogcal_table_v1(tmp_path: Path) -> None:
     table = _load(tmp_path, MINIMAL).table
     assert table.profile == "fogcal_table_v1" and table.transport.kind == "tcp"
+
+
+_UNIT = """\
+  - model: sim
+    serial_number: "{serial}"
+    rate_hz: 200
+    transport: {{kind: serial, port: /dev/pts/{port}}}
+    frame_layout: fogcal_sim
+    cabled: false
+"""
+
+
+def _units_station(serials: list[str], extra: str = "") -> str:
+    units = "".join(_UNIT.format(serial=s, port=i) for i, s in enumerate(serials))
+    imu_block = MINIMAL[MINIMAL.index("imu:") : MINIMAL.index("chamber:")]
+    return MINIMAL.replace(imu_block, "imus:\n" + units + extra)
+
+
+def test_imu_is_a_station_of_one_unit(tmp_path: Path) -> None:
+    station = _load(tmp_path, MINIMAL)
+    assert station.imus is None
+    assert station.units == (station.imu,)
+
+
+@settings(max_examples=25, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture])
+@given(st.lists(st.from_regex(r"[A-Z0-9]{1,6}", fullmatch=True), min_size=1, max_size=10))
+def test_imus_lists_one_to_eight_distinct_units(tmp_path: Path, serials: list[str]) -> None:
+    text = _units_station(serials)
+    if len(serials) > MAX_UNITS:
+        _fails(tmp_path, text, 4, "imus", "at most 8")
+        return
+    repeated = next((i for i, s in enumerate(serials) if s in serials[:i]), None)
+    if repeated is not None:
+        line = 6 + 6 * repeated
+        _fails(tmp_path, text, line, f"imus[{repeated}].serial_number", "serials must differ")
+        return
+    station = _load(tmp_path, text)
+    assert [unit.serial_number for unit in station.units] == serials
+    assert station.imu == station.units[0]
+    assert [unit.transport.port for unit in station.units] == [f"/dev/pts/{i}" for i in range(len(serials))]
+
+
+def test_imus_problems_are_one_line_at_the_unit(tmp_path: Path) -> None:
+    _fails(tmp_path, _units_station([]), 4, "imus", "must list 1 to 8 units")
+    text = _units_station(["A", "B"]).replace("    rate_hz: 200\n", "    rate_hz: fast\n", 2)
+    _fails(tmp_path, text, 7, "imus[0].rate_hz", "must be a number")
+    both = _units_station(["A"]) + MINIMAL[MINIMAL.index("imu:") : MINIMAL.index("chamber:")]
+    _fails(tmp_path, both, 4, "imus", "not both")
+
+
+def test_a_unit_states_its_lever_arm_guess(tmp_path: Path) -> None:
+    text = _units_station(["A"]).replace(
+        "    cabled: false\n", "    cabled: false\n    lever_arm_m: [0.1, 0, 0]\n"
+    )
+    assert _load(tmp_path, text).units[0].lever_arm_m == (0.1, 0.0, 0.0)
+    _fails(
+        tmp_path,
+        text.replace("[0.1, 0, 0]", "[2, 0, 0]"),
+        11,
+        "imus[0].lever_arm_m[0]",
+        "must be <= 1",
+    )
