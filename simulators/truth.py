@@ -15,10 +15,11 @@ from collections.abc import Mapping
 from pathlib import Path
 from typing import Annotated, Any, ClassVar
 
+import numpy as np
 import yaml
 from pydantic import Field, PlainValidator, field_validator, model_validator
 
-from drivers.config import StrictModel, load_model, parse_yaml, validate_data
+from drivers.config import FieldValueError, StrictModel, load_model, parse_yaml, validate_data
 
 REFERENCE_TEMP_C = 20.0
 
@@ -254,6 +255,18 @@ class StationSection(StrictModel):
     gravity_mps2: float | None = Field(default=None, gt=9.7, lt=9.9)
 
 
+class UnitTruth(StrictModel):
+    """One of several units on the fixture: its own IMU, gyro and accelerometer truth."""
+
+    imu: ImuSection = ImuSection()
+    gyro: GyroSection = GyroSection()
+    accel: AccelSection = AccelSection()
+
+
+# The fixture carries up to eight units (drivers/station.py MAX_UNITS).
+MAX_UNITS = 8
+
+
 class Truth(StrictModel):
     """The whole truth file."""
 
@@ -263,10 +276,48 @@ class Truth(StrictModel):
     thermal: ThermalSection = ThermalSection()
     table: TableSection = TableSection()
     station: StationSection = StationSection()
+    # Several units on one fixture; then the top-level imu, gyro and accel are theirs, not given here.
+    units: Annotated[list[UnitTruth], Field(min_length=1, max_length=MAX_UNITS)] | None = None
+
+    @model_validator(mode="after")
+    def _units_or_one_imu(self) -> Truth:
+        if self.units is None:
+            return self
+        given = sorted({"imu", "gyro", "accel"} & self.model_fields_set)
+        if given:
+            raise ValueError(
+                f"with units, each unit has its own imu, gyro and accel: leave out {', '.join(given)}"
+            )
+        serials = [unit.imu.serial for unit in self.units]
+        for i, serial in enumerate(serials):
+            if serial in serials[:i]:
+                raise FieldValueError(
+                    ("units", i, "imu", "serial"), f"{serial!r} is already a unit's: serials must differ"
+                )
+        return self
+
+    def unit_truths(self) -> list[Truth]:
+        """One plain truth per unit (the shared thermal, table and station with the unit's own sections);
+        a truth without ``units`` is one unit."""
+        if self.units is None:
+            return [self]
+        return [
+            Truth(
+                imu=u.imu,
+                gyro=u.gyro,
+                accel=u.accel,
+                thermal=self.thermal,
+                table=self.table,
+                station=self.station,
+            )
+            for u in self.units
+        ]
 
     def to_yaml(self) -> str:
         """The truth as YAML that :func:`load_truth` reads back into an equal model."""
-        return yaml.safe_dump(_plain(self.model_dump()), sort_keys=False, default_flow_style=None)
+        exclude = {"imu", "gyro", "accel"} if self.units is not None else None
+        data = self.model_dump(exclude=exclude)
+        return yaml.safe_dump(_plain(data), sort_keys=False, default_flow_style=None)
 
 
 def _plain(value: Any) -> Any:
@@ -280,6 +331,54 @@ def _plain(value: Any) -> Any:
 def default_truth() -> Truth:
     """The built-in truth: a small low-precision FOG IMU in an ordinary lab."""
     return Truth()
+
+
+# Where units sit on the fixture, from its centre (m, body axes): the default unit's place first, then
+# the fixture's other seats, so that each unit of a family has a lever arm of its own.
+FIXTURE_PLACES_M: tuple[tuple[float, float, float], ...] = (
+    (0.02, -0.01, 0.0),
+    (-0.06, 0.05, 0.0),
+    (0.05, 0.06, 0.03),
+    (-0.05, -0.06, 0.03),
+    (0.07, -0.04, -0.03),
+    (-0.07, 0.03, -0.03),
+    (0.03, 0.07, 0.05),
+    (-0.03, -0.07, -0.05),
+)
+# How far a family's unit strays from the truth it is drawn around: every error coefficient (not the
+# noise) scaled by a factor drawn around 1 with this spread.
+FAMILY_SPREAD = 0.3
+_ERROR_KEYS = {
+    "gyro": ("bias_dph", "scale_factor_ppm", "misalignment_urad", "asymmetry_ppm", "nonlinearity_ppm"),
+    "accel": ("bias_ug", "scale_factor_ppm", "misalignment_urad"),
+}
+
+
+def truth_family(base: Truth, count: int, seed: int) -> list[Truth]:
+    """``count`` unit truths: those ``base`` lists under ``units`` (exactly ``count`` of them), or else
+    ``base`` itself first and ``count − 1`` seeded variations of it, each at its own place on the fixture
+    with its own serial (``SIM-0002`` …)."""
+    if not 1 <= count <= MAX_UNITS:
+        raise ValueError(f"units: 1 to {MAX_UNITS} (got {count})")
+    if base.units is not None:
+        if len(base.units) != count:
+            raise ValueError(f"the truth lists {len(base.units)} units, not {count}")
+        return base.unit_truths()
+    rng = np.random.default_rng([seed, count])
+    family = [base]
+    for k in range(1, count):
+        data = base.model_dump()
+        for section, keys in _ERROR_KEYS.items():
+            for key in keys:
+                for axis, value in data[section][key].items():
+                    factor = 1.0 + FAMILY_SPREAD * float(rng.standard_normal())
+                    data[section][key][axis] = (
+                        value * factor if isinstance(value, float) else [c * factor for c in value]
+                    )
+        data["imu"]["serial"] = f"SIM-{k + 1:04d}"
+        data["imu"]["lever_arm_m"] = FIXTURE_PLACES_M[k]
+        family.append(Truth.model_validate(data))
+    return family
 
 
 def load_truth(path: str | Path) -> Truth:

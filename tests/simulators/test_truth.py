@@ -10,6 +10,7 @@ from hypothesis import strategies as st
 
 from drivers.config import ConfigError
 from simulators.truth import (
+    FIXTURE_PLACES_M,
     AxisCoefficients,
     Misalignment,
     Truth,
@@ -17,6 +18,7 @@ from simulators.truth import (
     evaluate,
     load_truth,
     parse_truth,
+    truth_family,
 )
 
 DOCS = Path(__file__).resolve().parents[2] / "docs" / "truth.md"
@@ -165,3 +167,56 @@ def test_docs_list_every_key() -> None:
     text = DOCS.read_text(encoding="utf-8")
     for key in _keys(Truth):
         assert f"`{key.split('.')[-1]}`" in text, key
+
+
+UNITS_TRUTH = """\
+thermal: {time_constant_s: 900}
+units:
+  - imu: {serial: A}
+    gyro: {bias_dph: 3.0}
+  - imu: {serial: B, lever_arm_m: [0.05, 0.05, 0]}
+    accel: {bias_ug: -50}
+"""
+
+
+def test_units_share_the_lab_and_keep_their_own_imu() -> None:
+    truth = parse_truth(UNITS_TRUTH)
+    a, b = truth.unit_truths()
+    assert (a.imu.serial, b.imu.serial) == ("A", "B")
+    assert a.thermal.time_constant_s == b.thermal.time_constant_s == 900
+    assert a.gyro.bias_dph.x == 3.0 and b.gyro.bias_dph == default_truth().gyro.bias_dph
+    assert b.accel.bias_ug.z == -50 and b.imu.lever_arm_m == (0.05, 0.05, 0.0)
+    assert parse_truth(truth.to_yaml()) == truth
+    assert truth_family(truth, 2, seed=9) == [a, b]
+    with pytest.raises(ValueError, match="lists 2 units, not 3"):
+        truth_family(truth, 3, seed=9)
+
+
+@pytest.mark.parametrize(
+    ("text", "line", "field", "words"),
+    [
+        (UNITS_TRUTH + "imu: {serial: C}\n", 1, "", "leave out imu"),
+        (UNITS_TRUTH.replace("serial: B", "serial: A"), 5, "units[1].imu.serial", "serials must differ"),
+        ("units: []\n", 1, "units", "at least 1"),
+    ],
+)
+def test_bad_units_are_one_line(tmp_path: Path, text: str, line: int, field: str, words: str) -> None:
+    with pytest.raises(ConfigError) as caught:
+        load_truth(write(tmp_path, text))
+    assert (caught.value.line, caught.value.field) == (line, field), str(caught.value)
+    assert words in caught.value.message
+
+
+@settings(max_examples=20, deadline=None)
+@given(st.integers(1, 8), st.integers(0, 2**31))
+def test_a_family_varies_the_truth_by_seed_and_places_each_unit(count: int, seed: int) -> None:
+    family = truth_family(default_truth(), count, seed)
+    assert family[0] == default_truth()
+    assert [t.imu.serial for t in family] == [f"SIM-{k + 1:04d}" for k in range(count)]
+    assert [t.imu.lever_arm_m for t in family] == list(FIXTURE_PLACES_M[:count])
+    assert len({t.gyro.bias_dph for t in family}) == count
+    assert all(
+        t.thermal == family[0].thermal and t.gyro.arw_deg_rthr == family[0].gyro.arw_deg_rthr for t in family
+    )
+    assert truth_family(default_truth(), count, seed) == family
+    assert all(parse_truth(t.to_yaml()) == t for t in family)
