@@ -15,6 +15,11 @@ Layout (docs/campaign-directory.md)::
     DIR/data/incomplete/          interrupted or unconfirmed segment files, never fitted
     DIR/data/superseded/          files of steps measured again (``fogcal resume --remeasure``)
 
+A campaign of several units (``imus:`` with more than one) keeps each unit's files in a campaign
+directory of its own, ``DIR/units/<serial>/`` (journal, procedure, a one-unit station, data,
+calibration, report, truth), and ``DIR`` holds the shared journal, inputs and log, ``summary.json`` and
+the summary ``report.html``.
+
 Every whole-file write goes through :func:`write_atomic` (temporary file, fsync, rename, fsync of the
 directory), so a kill leaves either the old file or the new one. JSON written by fogcal is strict:
 :func:`to_strict_json` turns NaN and ±Infinity into ``null``.
@@ -34,6 +39,7 @@ SEGMENT_SUFFIX = ".mcap"
 PART_SUFFIX = ".part"
 INCOMPLETE_DIR = "incomplete"
 SUPERSEDED_DIR = "superseded"
+SUMMARY_FORMAT = "fogcal-summary/1"
 
 
 @dataclass(frozen=True)
@@ -88,6 +94,18 @@ class CampaignDir:
     @property
     def superseded(self) -> Path:
         return self.data / SUPERSEDED_DIR
+
+    @property
+    def summary(self) -> Path:
+        return self.root / "summary.json"
+
+    @property
+    def units(self) -> Path:
+        return self.root / "units"
+
+    def unit(self, serial: str) -> Path:
+        """The campaign directory of unit ``serial`` of a several-unit campaign."""
+        return self.units / segment_file_stem(serial)
 
     def segment(self, segment_id: str) -> Path:
         """Where the completed file of segment ``segment_id`` lives."""

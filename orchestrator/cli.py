@@ -122,6 +122,7 @@ def _cmd_dry_run(args: argparse.Namespace) -> int:
         lab_timing=args.lab_timing,
         table_profile=args.table_profile or DEFAULT_TABLE_PROFILE,
         imu_layout=args.imu_layout or SIMULATED_LAYOUT,
+        imus=args.imus,
     )
     return _campaign_ended(outcome)
 
@@ -306,6 +307,13 @@ def build_parser() -> argparse.ArgumentParser:
     )
     _add_table_profile_option(p)
     _add_imu_layout_option(p)
+    p.add_argument(
+        "--imus",
+        type=int,
+        metavar="N",
+        help="simulate N units (1 to 8) on the fixture, each at its own place with its own truth "
+        "(default: the truth's units, or one)",
+    )
 
     p = add("resume", _cmd_resume, "Resume an interrupted campaign where it stopped.")
     p.add_argument("dir", type=_existing_dir, help="campaign directory")

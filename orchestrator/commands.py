@@ -20,6 +20,8 @@ from importlib.metadata import PackageNotFoundError, version
 from pathlib import Path
 from typing import Any
 
+import yaml
+
 from drivers import plugins
 from drivers.chamber import Chamber, ModbusChamber
 from drivers.clock import NS_PER_S, Clock, RealClock
@@ -56,6 +58,7 @@ from orchestrator.engine import (
     EngineResult,
     EngineTiming,
     OperatorStopped,
+    UnitLink,
 )
 from orchestrator.journal import Event, Journal
 from orchestrator.logs import log_to_file, module_warnings_to
@@ -137,11 +140,12 @@ class DeviceSet:
         d = self.devices
         await d.chamber.connect()
         await d.table.connect()
-        await d.imu.start()
+        for imu in d.units:
+            await imu.start()
 
     async def close(self) -> None:
         d = self.devices
-        for closer in (d.imu.stop, d.table.close, d.chamber.close, d.operator.close):
+        for closer in (*(imu.stop for imu in d.units), d.table.close, d.chamber.close, d.operator.close):
             try:
                 await asyncio.wait_for(closer(), 10.0)
             except Exception as exc:
@@ -282,16 +286,22 @@ def terminal_operator(section: Mapping[str, Any], context: DriverContext) -> Ope
 
 
 def build_device(
-    station: Station, kind: Kind, clock: Clock, *, read_policy: ReadPolicy = LAB_READ_POLICY
+    station: Station,
+    kind: Kind,
+    clock: Clock,
+    *,
+    read_policy: ReadPolicy = LAB_READ_POLICY,
+    unit: int | None = None,
 ) -> tuple[Any, list[LinkCounters]]:
-    """The device of the station's ``kind`` section, from the factory its ``driver`` (the operator's
-    ``kind``) names, and the counters of the links it opened."""
-    section = getattr(station, kind)
+    """The device of the station's ``kind`` section (``unit``: the IMU of ``imus[unit]``), from the
+    factory its ``driver`` (the operator's ``kind``) names, and the counters of the links it opened."""
+    section: Any = getattr(station, kind) if unit is None else station.units[unit]
+    where: tuple[str | int, ...] = (kind,) if unit is None else ("imus", unit)
     name = section.kind if kind == "operator" else section.driver
     file, lines, base_dir = station.source
     # The station file was validated against the drivers installed: the name is one of them.
     make = plugins.factory(kind, name)
-    context = DriverContext(clock, read_policy, file, lines, (kind,), base_dir)
+    context = DriverContext(clock, read_policy, file, lines, where, base_dir)
     # The keys as the file gives them: a driver's own checks may depend on which ones it gives.
     return make(section.model_dump(exclude_unset=True), context), context.links
 
@@ -329,9 +339,14 @@ def build_devices(
     chamber, chamber_links = build_chamber(station, clock)
     table, table_links = build_table(station, clock)
     imu = build_imu(station, clock, read_policy=read_policy)
+    more = [
+        build_device(station, "imu", clock, read_policy=read_policy, unit=k)[0]
+        for k in range(1, len(station.units))
+    ]
     if operator is None:
         operator, _ = build_device(station, "operator", clock)
-    return DeviceSet(Devices(chamber, table, imu, operator, clock), [*chamber_links, *table_links])
+    devices = Devices(chamber, table, imu, operator, clock, units=(imu, *more))
+    return DeviceSet(devices, [*chamber_links, *table_links])
 
 
 # -- campaign directories ------------------------------------------------------------------------------
@@ -395,6 +410,43 @@ def load_campaign_dir(campaign_dir: Path) -> Campaign:
     return Campaign(campaign_dir, procedure_text, station_text, procedure, station)
 
 
+# -- several units ---------------------------------------------------------------------------------------
+
+
+def unit_station_text(station_text: str, unit: int) -> str:
+    """The one-unit station of ``imus[unit]``: the station file with that unit as its ``imu``."""
+    data = yaml.safe_load(station_text)
+    one = {
+        ("imu" if key == "imus" else key): (value[unit] if key == "imus" else value)
+        for key, value in data.items()
+    }
+    return yaml.safe_dump(one, sort_keys=False)
+
+
+def open_unit_campaigns(campaign: Campaign, journal: Journal) -> list[tuple[Path, Journal]]:
+    """Each unit's own campaign directory (``DIR/units/<serial>``) and journal, made on the first run: the
+    procedure, a one-unit station, and a journal with the campaign's metadata."""
+    opened: list[tuple[Path, Journal]] = []
+    try:
+        for k, section in enumerate(campaign.station.units):
+            unit_dir = CampaignDir(campaign.dir).unit(section.serial_number)
+            files = CampaignDir(unit_dir)
+            if files.is_campaign():
+                opened.append((unit_dir, Journal.open(unit_dir)))
+                continue
+            unit_dir.mkdir(parents=True, exist_ok=True)
+            station_text = unit_station_text(campaign.station_text, k)
+            write_atomic(files.procedure, campaign.procedure_text)
+            write_atomic(files.station, station_text)
+            meta = {**journal.meta(), "station_sha256": sha256_text(station_text)}
+            opened.append((unit_dir, Journal.create(unit_dir, meta)))
+    except BaseException:
+        for _, unit_journal in opened:
+            unit_journal.close()
+        raise
+    return opened
+
+
 # -- running -------------------------------------------------------------------------------------------
 
 
@@ -446,6 +498,16 @@ async def run_engine(
         engine.request_stop(name)
         task.cancel()
 
+    several = len(campaign.station.units) > 1
+    unit_dirs = open_unit_campaigns(campaign, journal) if several else []
+    units = (
+        [
+            UnitLink(imu, directory, unit_journal)
+            for imu, (directory, unit_journal) in zip(device_set.devices.units, unit_dirs, strict=True)
+        ]
+        if several
+        else []
+    )
     engine = Engine(
         procedure=campaign.procedure,
         station=campaign.station,
@@ -462,6 +524,7 @@ async def run_engine(
         reconnects_counter=device_set.reconnects,
         on_step=on_step,
         timing=timing,
+        units=units,
     )
     for signum in (signal.SIGINT, signal.SIGTERM):
         loop.add_signal_handler(signum, on_signal, signum)
@@ -486,6 +549,8 @@ async def run_engine(
                 loop.remove_signal_handler(signum)
             await device_set.close()
             view.close()
+            for _, unit_journal in unit_dirs:
+                unit_journal.close()
     assert result.calibration_path is not None
     return Outcome.completed(campaign.dir, result.calibration_path, result.failures)
 

@@ -18,9 +18,13 @@ Safety rules, in the order the engine applies them:
 from __future__ import annotations
 
 import asyncio
+import concurrent.futures
 import contextlib
+import functools
 import logging
 import math
+import multiprocessing
+import os
 from collections import deque
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field, replace
@@ -37,7 +41,15 @@ from drivers.modbus import ModbusError
 from drivers.operator import Operator, OperatorError, OperatorResponse, PoseRequest
 from drivers.station import Station
 from drivers.table import RateTable, TableControllerFrozen, TableError, TableFault, TableState
-from orchestrator.campaign_dir import INCOMPLETE_DIR, CampaignDir, is_segment_file, move_aside, write_atomic
+from orchestrator.campaign_dir import (
+    INCOMPLETE_DIR,
+    SUMMARY_FORMAT,
+    CampaignDir,
+    is_segment_file,
+    move_aside,
+    to_strict_json,
+    write_atomic,
+)
 from orchestrator.journal import Journal, JournalError
 from orchestrator.mcapio import read_campaign_segments
 from orchestrator.recorder import RecorderError, SegmentSink, SegmentWriter
@@ -45,7 +57,7 @@ from orchestrator.recorder_process import RecorderProcess
 from orchestrator.soak import SoakCriteria, SoakMonitor, SoakState, slope_is_resolvable
 from orchestrator.view import View
 from procedures.estimate.earth import pose_from_up
-from procedures.estimate.fit import fit_point
+from procedures.estimate.fit import PointResult, fit_point
 from procedures.estimate.noise import noise_from_segments
 from procedures.estimate.segment import (
     TRACE_KINDS,
@@ -118,6 +130,12 @@ class Devices:
     imu: ImuSource
     operator: Operator
     clock: Clock
+    # Every unit's stream, in the station's order (``imu`` is the first); empty: ``imu`` alone.
+    units: tuple[ImuSource, ...] = ()
+
+    def __post_init__(self) -> None:
+        if not self.units:
+            self.units = (self.imu,)
 
 
 class _TraceBins:
@@ -196,22 +214,57 @@ class _TraceBins:
         return out
 
 
-@dataclass
-class _Recording:
-    """The step being recorded: its file and what feeds it."""
+@dataclass(frozen=True)
+class UnitLink:
+    """Where a unit of a several-unit campaign goes: its stream, its own campaign directory
+    (``DIR/units/<serial>``, docs/campaign-directory.md) and that directory's journal."""
 
-    step: Step
+    imu: ImuSource
+    directory: Path
+    journal: Journal
+
+
+@dataclass
+class _Unit:
+    """One unit under test: its stream, its directory and journal, what it recorded of the point being
+    measured. A one-unit campaign's unit is the campaign itself (its directory and journal)."""
+
+    serial: str
+    imu: ImuSource
+    dir: CampaignDir
+    journal: Journal
+    station_meta: dict[str, str]
+    rate_hz: float
+    recent: deque[ImuBlock] = field(default_factory=lambda: deque(maxlen=64))
+    segments: dict[str, Segment] = field(default_factory=dict)
+    traces: dict[str, Segment] = field(default_factory=dict)
+    recorder: RecorderProcess | None = None
+
+
+@dataclass
+class _Channel:
+    """One unit's file of the step being recorded and what feeds it."""
+
+    unit: _Unit
     writer: SegmentSink
-    start_ns: int
-    kind: str
-    full_rate: bool
     traces: _TraceBins = field(default_factory=_TraceBins)
-    soak: SoakMonitor | None = None
     # The one-second means of a soak or settle, kept for the point's thermal-rate estimate.
     trace_rows: list[tuple[int, np.ndarray, np.ndarray, float, int]] = field(default_factory=list)
     frames0: int = 0
     rejected0: int = 0
     lost0: int = 0
+
+
+@dataclass
+class _Recording:
+    """The step being recorded: each unit's file, and what the units share."""
+
+    step: Step
+    channels: list[_Channel]
+    start_ns: int
+    kind: str
+    full_rate: bool
+    soak: SoakMonitor | None = None
     retries0: int = 0
     reconnects0: int = 0
     failed: bool = False
@@ -239,7 +292,11 @@ class Engine:
         record_raw: bool = True,
         on_step: Callable[[Step], None] | None = None,
         timing: EngineTiming = LAB_TIMING,
+        units: Sequence[UnitLink] = (),
     ) -> None:
+        """``units``: with several units (``station.imus``), where each goes, in the station's order; the
+        campaign's own ``journal`` then holds the shared steps and events. Without, the station's one
+        unit is ``devices.imu``, recorded in the campaign directory itself."""
         self.procedure = procedure
         self.station = station
         self.station_info = station_info
@@ -258,10 +315,6 @@ class Engine:
         self._record_raw = record_raw
         self._on_step = on_step
         self._recording: _Recording | None = None
-        self._recorder: RecorderProcess | None = None
-        self._recent: deque[ImuBlock] = deque(maxlen=64)
-        self._segments: dict[str, Segment] = {}
-        self._traces: dict[str, Segment] = {}
         self._fault: CampaignStopped | None = None
         self._wake = asyncio.Event()
         self._stop_requested: str | None = None
@@ -276,42 +329,73 @@ class Engine:
         self._last_chamber: ChamberState | None = None
         self._last_table: TableState | None = None
         self._needs_resoak = False
-        self._station_meta = {
-            "latitude_deg": repr(station_info.latitude_deg),
-            "height_m": repr(station_info.height_m),
-            "gravity_mps2": repr(station_info.gravity_mps2),
-            "imu_model": station.imu.model,
-            "imu_serial": station.imu.serial_number,
-            "rate_hz": repr(float(station.imu.rate_hz)),
-            "frame_layout": station.imu.frame_layout,
-        }
+        links = units or (UnitLink(devices.imu, campaign_dir, journal),)
+        if len(links) != len(station.units):
+            raise ValueError(f"{len(links)} unit links for a station of {len(station.units)} units")
+        self.units = [
+            _Unit(
+                section.serial_number,
+                link.imu,
+                CampaignDir(link.directory),
+                link.journal,
+                {
+                    "latitude_deg": repr(station_info.latitude_deg),
+                    "height_m": repr(station_info.height_m),
+                    "gravity_mps2": repr(station_info.gravity_mps2),
+                    "imu_model": section.model,
+                    "imu_serial": section.serial_number,
+                    "rate_hz": repr(float(section.rate_hz)),
+                    "frame_layout": section.frame_layout,
+                },
+                float(section.rate_hz),
+            )
+            for link, section in zip(links, station.units, strict=True)
+        ]
+        # The journals a step is marked in: each unit's when they are apart, the campaign's last, so that
+        # a step the campaign's journal has done is done in every unit's.
+        self._journals = [*(u.journal for u in self.units if u.journal is not journal), journal]
+        self._pool: concurrent.futures.ProcessPoolExecutor | None = None
         self._procedure_meta = {"name": procedure.name, "sha256": procedure_sha256}
-        devices.imu.add_listener(self._on_imu_block)
-        devices.imu.add_raw_listener(self._on_imu_raw)
+        for k, unit in enumerate(self.units):
+            unit.imu.add_listener(functools.partial(self._on_imu_block, k))
+            unit.imu.add_raw_listener(functools.partial(self._on_imu_raw, k))
 
     # -- the IMU stream ---------------------------------------------------------------------------
 
-    def _on_imu_block(self, block: ImuBlock) -> None:
-        self._recent.append(block)
+    @property
+    def _several(self) -> bool:
+        return len(self.units) > 1
+
+    def _on_imu_block(self, k: int, block: ImuBlock) -> None:
+        self.units[k].recent.append(block)
         rec = self._recording
         if rec is None or rec.failed:
             return
+        channel = rec.channels[k]
         try:
             if rec.full_rate:
-                rec.writer.write_imu(block)
-            for t_ns, gyro, accel, temp_c, n in rec.traces.add(block):
-                rec.writer.write_trace(t_ns, gyro, accel, temp_c, n)
+                channel.writer.write_imu(block)
+            for t_ns, gyro, accel, temp_c, n in channel.traces.add(block):
+                channel.writer.write_trace(t_ns, gyro, accel, temp_c, n)
                 if not rec.full_rate:
-                    rec.trace_rows.append((t_ns, gyro, accel, temp_c, n))
-                if rec.soak is not None:
+                    channel.trace_rows.append((t_ns, gyro, accel, temp_c, n))
+                # The units share the chamber: the first unit's temperature judges the soak.
+                if rec.soak is not None and k == 0:
                     rec.soak.add_imu_temperature(t_ns, temp_c)
         except RecorderError as exc:
             self._recording_failed(rec, exc)
 
-    def _on_imu_raw(self, data: bytes) -> None:
+    def _on_imu_raw(self, k: int, data: bytes) -> None:
         rec = self._recording
         if rec is not None and rec.full_rate and self._record_raw:
-            self._record(rec, rec.writer.write_raw, self.clock.now_ns(), data)
+            self._record(rec, rec.channels[k].writer.write_raw, self.clock.now_ns(), data)
+
+    def _record_all(self, rec: _Recording | None, method: str, *args: Any) -> None:
+        """One write of what the units share (table, chamber, operator) to every unit's file."""
+        if rec is None:
+            return
+        for channel in rec.channels:
+            self._record(rec, getattr(channel.writer, method), *args)
 
     def _record(self, rec: _Recording | None, write: Callable[..., None], *args: Any) -> None:
         """One write to the segment file being recorded, unless there is none or it already failed."""
@@ -343,10 +427,9 @@ class Engine:
         self._table_polls += 1
         rec = self._recording
         if rec is not None:
-            write = rec.writer.write_table_state
-            self._record(
+            self._record_all(
                 rec,
-                write,
+                "write_table_state",
                 state.t_ns,
                 state.angle_deg,
                 state.rate_dps,
@@ -369,13 +452,15 @@ class Engine:
         self._last_chamber = state
         rec = self._recording
         if rec is not None and not rec.failed:
-            write = rec.writer.write_chamber_state
-            self._record(rec, write, state.t_ns, state.air_c, state.setpoint_c, state.mode, state.alarm)
+            self._record_all(
+                rec, "write_chamber_state", state.t_ns, state.air_c, state.setpoint_c, state.mode, state.alarm
+            )
             if rec.soak is not None:
                 rec.soak.add_chamber(state.t_ns, state.air_c, state.setpoint_c)
         if state.alarm:
             self._set_fault(DeviceFault(f"chamber alarm {state.alarm}"))
-        self.view.chamber(state, self._recent[-1].temperature_c[-1] if self._recent else None)
+        recent = self.units[0].recent
+        self.view.chamber(state, recent[-1].temperature_c[-1] if recent else None)
 
     def _start_table_polling(self) -> None:
         if self._table_timer is None:
@@ -467,24 +552,30 @@ class Engine:
         """Journal the step as running and open its file. ``segment_id`` names a segment that is not a
         plan step (a resumed soak, a pose check), journaled and recorded under its own id."""
         recorded = step if segment_id is None else replace(step, id=segment_id)
-        attempts = self.journal.mark_running(recorded.id, self.clock.now_ns())
-        name = recorded.id if attempts <= 1 else f"{recorded.id}/attempt{attempts}"
-        path = self.dir.segment(name)
-        assert self._recorder is not None, "segments are recorded only while the engine runs"
-        writer = self._recorder.open(
-            path, station_meta=self._station_meta, procedure_meta=self._procedure_meta
-        )
-        counters = self.devices.imu.counters
+        now_ns = self.clock.now_ns()
+        if self._several:
+            self.journal.mark_running(recorded.id, now_ns)
+        channels = []
+        for unit in self.units:
+            attempts = unit.journal.mark_running(recorded.id, now_ns)
+            name = recorded.id if attempts <= 1 else f"{recorded.id}/attempt{attempts}"
+            assert unit.recorder is not None, "segments are recorded only while the engine runs"
+            writer = unit.recorder.open(
+                unit.dir.segment(name), station_meta=unit.station_meta, procedure_meta=self._procedure_meta
+            )
+            counters = unit.imu.counters
+            channels.append(
+                _Channel(
+                    unit, writer, frames0=counters.frames, rejected0=counters.rejected, lost0=counters.lost
+                )
+            )
         rec = _Recording(
             step=recorded,
-            writer=writer,
+            channels=channels,
             start_ns=self.clock.now_ns(),
             kind=kind,
             full_rate=full_rate,
             soak=soak,
-            frames0=counters.frames,
-            rejected0=counters.rejected,
-            lost0=counters.lost,
             retries0=self._retries_counter(),
             reconnects0=self._reconnects_counter(),
         )
@@ -495,8 +586,19 @@ class Engine:
 
     def _complete(self, rec: _Recording) -> None:
         """End a recording that is not a measurement and mark its step done with its file."""
-        _, path = self._end(rec)
-        self.journal.mark_done(rec.step.id, self.clock.now_ns(), path.name)
+        ended = self._end(rec)
+        self._mark_done(rec.step.id, ended[0][1].name)
+
+    def _mark_done(self, step_id: str, file: str | None) -> None:
+        """The step is done in every journal; each unit's file of it has the same name in its ``data/``."""
+        now_ns = self.clock.now_ns()
+        for journal in self._journals:
+            journal.mark_done(step_id, now_ns, file)
+
+    def _mark_running(self, step_id: str) -> None:
+        now_ns = self.clock.now_ns()
+        for journal in self._journals:
+            journal.mark_running(step_id, now_ns)
 
     def _started(self, step: Step) -> None:
         self.view.step(step, self._plan_position(step))
@@ -507,8 +609,8 @@ class Engine:
         ids = [s.id for s in self.plan]
         return ids.index(step.id) + 1, len(ids)
 
-    def _record_for(self, rec: _Recording) -> SegmentRecord:
-        counters = self.devices.imu.counters
+    def _record_for(self, rec: _Recording, channel: _Channel) -> SegmentRecord:
+        counters = channel.unit.imu.counters
         step = rec.step
         return SegmentRecord(
             segment_id=step.id,
@@ -520,29 +622,39 @@ class Engine:
             azimuth_deg=step.azimuth_deg,
             start_ns=rec.start_ns,
             end_ns=self.clock.now_ns(),
-            frames=counters.frames - rec.frames0,
-            rejected=counters.rejected - rec.rejected0,
-            lost=counters.lost - rec.lost0,
+            frames=counters.frames - channel.frames0,
+            rejected=counters.rejected - channel.rejected0,
+            lost=counters.lost - channel.lost0,
             retries=self._retries_counter() - rec.retries0,
             reconnects=self._reconnects_counter() - rec.reconnects0,
         )
 
-    def _end(self, rec: _Recording) -> tuple[SegmentRecord, Path]:
+    def _end(self, rec: _Recording) -> list[tuple[SegmentRecord, Path]]:
+        """Finish every unit's file of the recording: each unit's record and file, in the units' order."""
         self._raise_on_fault()
-        record = self._record_for(rec)
-        rec.writer.write_segment(record)
-        path = rec.writer.finish()
+        records = [self._record_for(rec, channel) for channel in rec.channels]
+        for channel, record in zip(rec.channels, records, strict=True):
+            channel.writer.write_segment(record)
+        ended = [
+            (record, channel.writer.finish()) for channel, record in zip(rec.channels, records, strict=True)
+        ]
         self._recording = None
-        if rec.full_rate:
-            self._segments[record.segment_id] = rec.writer.collected_segment()
-        elif record.kind in TRACE_KINDS and record.point >= 0:
-            self._traces[record.segment_id] = Segment(record, ImuArrays(), TableArrays(), _trace(rec, record))
-        return record, path
+        for channel, (record, _) in zip(rec.channels, ended, strict=True):
+            unit = channel.unit
+            if rec.full_rate:
+                unit.segments[record.segment_id] = channel.writer.collected_segment()
+            elif record.kind in TRACE_KINDS and record.point >= 0:
+                unit.traces[record.segment_id] = Segment(
+                    record, ImuArrays(), TableArrays(), _trace(channel, record)
+                )
+        return ended
 
     def _abandon(self, rec: _Recording | None) -> None:
-        if rec is not None:
+        if rec is None:
+            return
+        for channel in rec.channels:
             try:
-                moved = rec.writer.abandon()
+                moved = channel.writer.abandon()
                 if moved is not None:
                     log.info("partial file of %s moved to %s", rec.step.id, moved)
             except RecorderError as exc:
@@ -563,7 +675,8 @@ class Engine:
         operator has seen the table's latched fault and cleared its cause (never an e-stop)."""
         try:
             self._set_aside_unfinished_files()
-            self._recorder = RecorderProcess()
+            for unit in self.units:
+                unit.recorder = RecorderProcess()
             await self._prepare(reset_table_fault=reset_table_fault)
             for step in self.plan:
                 if self.journal.is_done(step.id):
@@ -587,28 +700,40 @@ class Engine:
             self._stop_table_polling()
             if self._chamber_timer is not None:
                 self._chamber_timer.cancel()
-            if self._recorder is not None:
-                self._recorder.close()
-                self._recorder = None
+            for unit in self.units:
+                if unit.recorder is not None:
+                    unit.recorder.close()
+                    unit.recorder = None
+            if self._pool is not None:
+                self._pool.shutdown(cancel_futures=True)
+                self._pool = None
 
     def _set_aside_unfinished_files(self) -> None:
         """Move every file in ``data/`` that is not the file of a done step to ``data/incomplete/``: a
         partial file of the step a kill interrupted, or a finished one the journal never marked done. The
         fitter, which reads ``data/*.mcap``, then sees each segment exactly once."""
-        steps = self.journal.steps()
-        if not steps or not self.data_dir.is_dir():
-            return  # a new campaign: nothing of an earlier run to set aside
-        kept = {row.file for row in steps if row.state == "done" and row.file}
-        for path in sorted(self.data_dir.iterdir()):
-            if not path.is_file() or path.name in kept:
-                continue
-            if is_segment_file(path):
-                moved = move_aside(path, INCOMPLETE_DIR)
-                detail = {
-                    "message": "unfinished file set aside",
-                    "file": str(moved.relative_to(self.dir.root)),
-                }
-                self.journal.log_event(self.clock.now_ns(), "info", detail)
+        for unit in self.units:
+            steps = unit.journal.steps()
+            data_dir = unit.dir.data
+            if not steps or not data_dir.is_dir():
+                continue  # a new campaign: nothing of an earlier run to set aside
+            # A unit's file of a step the campaign has not marked done (a kill between the journals) is
+            # measured again with the other units.
+            kept = {
+                row.file
+                for row in steps
+                if row.state == "done" and row.file and self.journal.is_done(row.step_id)
+            }
+            for path in sorted(data_dir.iterdir()):
+                if not path.is_file() or path.name in kept:
+                    continue
+                if is_segment_file(path):
+                    moved = move_aside(path, INCOMPLETE_DIR)
+                    detail = {
+                        "message": "unfinished file set aside",
+                        "file": str(moved.relative_to(self.dir.root)),
+                    }
+                    self.journal.log_event(self.clock.now_ns(), "info", detail)
 
     def _note_done(self, step: Step) -> None:
         if step.pose is not None and step.kind in {"pose", "rate", "static", "noise"}:
@@ -691,7 +816,7 @@ class Engine:
 
     def _soak_criteria(self, *, restabilise: bool) -> SoakCriteria:
         p = self.procedure
-        resolution_c = self.devices.imu.temperature_resolution_c
+        resolution_c = self.units[0].imu.temperature_resolution_c
         if restabilise:
             r = p.restabilise
             window_s = r.window_min * 60
@@ -796,22 +921,32 @@ class Engine:
             f"rate table did not reach {angle_deg:g}° within {MOVE_TIMEOUT_S:g} s",
         )
 
-    def _detected_pose(self) -> str | None:
-        blocks = list(self._recent)
+    def _detected_pose(self, unit: _Unit) -> str | None:
+        blocks = list(unit.recent)
         if not blocks:
             return None
         accel = np.concatenate([b.accel_g for b in blocks])
-        n = max(1, round(POSE_CHECK_S * self.devices.imu.rate_hz))
+        n = max(1, round(POSE_CHECK_S * unit.rate_hz))
         mean = accel[-n:].mean(axis=0)
         norm = float(np.linalg.norm(mean))
         if not math.isfinite(norm) or norm < 0.5:
             return None
         return pose_from_up(mean / norm)
 
-    async def _read_pose(self) -> str | None:
-        self._recent.clear()
+    async def _read_poses(self) -> list[str | None]:
+        """The pose each unit's accelerometers say, in the units' order."""
+        for unit in self.units:
+            unit.recent.clear()
         await self._wait(POSE_CHECK_S + 0.5)
-        return self._detected_pose()
+        return [self._detected_pose(unit) for unit in self.units]
+
+    def _disagreeing(self, poses: list[str | None], pose: str) -> str:
+        """``unit SIM-0002 reads -Y``: the units whose pose is not ``pose`` (empty when all agree)."""
+        return ", ".join(
+            f"unit {unit.serial} reads {detected or 'no clear pose'}"
+            for unit, detected in zip(self.units, poses, strict=True)
+            if detected != pose
+        )
 
     async def _notify(self, message: str) -> None:
         argv = self.station.operator.notify
@@ -839,7 +974,7 @@ class Engine:
                 prompt_id, step.pose, step.point, float(step.setpoint_c or 0.0), self._pose, attempt, reason
             )
             now = self.clock.now_ns()
-            rec.writer.write_operator(now, prompt_id, step.pose, None, None, None)
+            self._record_all(rec, "write_operator", now, prompt_id, step.pose, None, None, None)
             self.journal.log_event(
                 now, "prompt", {"prompt_id": prompt_id, "pose": step.pose, "reason": reason}
             )
@@ -856,29 +991,41 @@ class Engine:
                     self.clock.now_ns(), "response", {"prompt_id": prompt_id, "response": "abort"}
                 )
                 raise OperatorStopped(f"operator stopped the campaign at {step.id}: {response.detail}")
-            detected = await self._read_pose() if response.response == "done" else None
-            accepted = detected == step.pose
+            done = response.response == "done"
+            poses: list[str | None] = await self._read_poses() if done else [None] * len(self.units)
+            accepted = all(detected == step.pose for detected in poses)
             now = self.clock.now_ns()
-            rec.writer.write_operator(now, prompt_id, step.pose, response.response, detected, accepted)
-            self.journal.log_event(
-                now,
-                "response",
-                {
-                    "prompt_id": prompt_id,
-                    "response": response.response,
-                    "pose_detected": detected,
-                    "accepted": accepted,
-                },
-            )
+            for channel, detected in zip(rec.channels, poses, strict=True):
+                self._record(
+                    rec,
+                    channel.writer.write_operator,
+                    now,
+                    prompt_id,
+                    step.pose,
+                    response.response,
+                    detected,
+                    detected == step.pose,
+                )
+            detail: dict[str, Any] = {
+                "prompt_id": prompt_id,
+                "response": response.response,
+                "pose_detected": poses[0],
+                "accepted": accepted,
+            }
+            if self._several:
+                detail["pose_detected"] = {u.serial: p for u, p in zip(self.units, poses, strict=True)}
+            self.journal.log_event(now, "response", detail)
             if accepted:
                 self._pose = step.pose
                 self._pose_verified = True
                 return
-            reason = (
-                f"the accelerometers say {detected or 'no clear pose'}, not {step.pose}: check the fixture"
-                if response.response == "done"
-                else f"the operator could not take the pose: {response.detail}"
-            )
+            if not done:
+                reason = f"the operator could not take the pose: {response.detail}"
+            elif self._several:
+                reason = f"{self._disagreeing(poses, step.pose)}, not {step.pose}: check the fixture"
+            else:
+                says = poses[0] or "no clear pose"
+                reason = f"the accelerometers say {says}, not {step.pose}: check the fixture"
             self.view.message(f"pose check failed at {step.id}: {reason}")
         raise CampaignStopped(
             f"pose {step.pose} not confirmed after {MAX_POSE_ATTEMPTS} attempts at {step.id}"
@@ -887,18 +1034,18 @@ class Engine:
     async def _pose_step(self, step: Step) -> None:
         rec = self._begin(step, "settle", full_rate=False)
         await self._ensure_table_safe()
-        detected = await self._read_pose()
-        if step.flip or detected != step.pose:
-            await self._request_pose(
-                step, rec, reason="" if step.flip else f"the fixture reads {detected}, expected {step.pose}"
-            )
+        assert step.pose is not None
+        poses = await self._read_poses()
+        if step.flip or any(detected != step.pose for detected in poses):
+            wrong = self._disagreeing(poses, step.pose) if self._several else f"the fixture reads {poses[0]}"
+            await self._request_pose(step, rec, reason="" if step.flip else f"{wrong}, expected {step.pose}")
             monitor = SoakMonitor(
                 self._soak_criteria(restabilise=True), self.clock.now_ns(), floor_from_air=False
             )
             rec.soak = monitor
             await self._wait_stable(monitor, f"re-stabilisation after the flip to {step.pose}")
         else:
-            self._pose = detected
+            self._pose = step.pose
             self._pose_verified = True
         await self.devices.table.enable()
         self._complete(rec)
@@ -932,22 +1079,25 @@ class Engine:
                 await body(step)
             finally:
                 self._stop_table_polling()
-            record, path = self._end(rec)
-            loss = self._loss_fraction(record)
-            if loss <= limit:
-                self.journal.mark_done(step.id, self.clock.now_ns(), path.name)
+            ended = self._end(rec)
+            losses = [self._loss_fraction(record) for record, _ in ended]
+            if max(losses) <= limit:
+                self._mark_done(step.id, ended[0][1].name)
                 return
-            self._segments.pop(record.segment_id, None)
-            moved = move_aside(path, INCOMPLETE_DIR)
-            self.journal.log_event(
-                self.clock.now_ns(),
-                "fault",
-                {
+            # The units are measured together: one unit's loss measures the step again for all.
+            loss = max(losses)
+            for unit, (record, path) in zip(self.units, ended, strict=True):
+                unit.segments.pop(record.segment_id, None)
+                moved = move_aside(path, INCOMPLETE_DIR)
+                detail = {
                     "step": step.id,
-                    "message": f"frame loss {loss:.2%} above {limit:.2%}; measuring again",
+                    "message": f"frame loss {self._loss_fraction(record):.2%} above {limit:.2%}; "
+                    "measuring again",
                     "file": str(moved),
-                },
-            )
+                }
+                if self._several:
+                    detail["unit"] = unit.serial
+                self.journal.log_event(self.clock.now_ns(), "fault", detail)
             self.view.message(
                 f"{step.id}: frame loss {loss:.2%} above the limit {limit:.2%}; measuring again"
             )
@@ -1003,60 +1153,117 @@ class Engine:
 
     # -- fitting -------------------------------------------------------------------------------------
 
-    def _point_segments(self, point: int) -> list[Segment]:
+    def _point_segments(self, unit: _Unit, point: int) -> list[Segment]:
         steps = [s for s in self.plan if s.point == point and s.kind in {"rate", "static"}]
-        missing = [s.id for s in steps if s.id not in self._segments]
+        missing = [s.id for s in steps if s.id not in unit.segments]
         if missing:
             # Resumed: the earlier segments of this point come from their files.
-            _, _, segments = read_campaign_segments(self.data_dir)
+            _, _, segments = read_campaign_segments(unit.dir.data)
             for seg in segments:
-                kept = self._traces if seg.record.kind in TRACE_KINDS else self._segments
+                kept = unit.traces if seg.record.kind in TRACE_KINDS else unit.segments
                 kept.setdefault(seg.record.segment_id, seg)
-        traces = [t for t in self._traces.values() if t.record.point == point]
-        return [self._segments[s.id] for s in steps if s.id in self._segments] + traces
+        traces = [t for t in unit.traces.values() if t.record.point == point]
+        return [unit.segments[s.id] for s in steps if s.id in unit.segments] + traces
 
-    async def _fit(self, step: Step) -> None:
+    async def _fit_points(self, step: Step) -> list[PointResult]:
+        """Each unit's point, fitted on its own: in process for one unit, else in a process pool so that
+        the units' fits share the cores while the engine's loop goes on."""
         assert step.point is not None
-        self.journal.mark_running(step.id, self.clock.now_ns())
-        self._started(step)
-        segments = self._point_segments(step.point)
-        result = fit_point(
-            segments,
-            self.station_info,
+        fit = functools.partial(
+            fit_point,
+            station=self.station_info,
             index=step.point,
             setpoint_c=float(step.setpoint_c or 0.0),
             validation=step.validation,
             options=fit_options(self.procedure),
         )
-        point = result.to_json()
-        path = self.dir.segment(step.id)
-        writer = SegmentWriter(path, station_meta=self._station_meta, procedure_meta=self._procedure_meta)
-        writer.write_fit_point(self.clock.now_ns(), point)
-        writer.finish()
-        self.journal.record_point(step.point, point)
-        self.journal.mark_done(step.id, self.clock.now_ns(), path.name)
-        self.view.point(point)
-        for finding in result.findings:
-            self.view.message(f"point {step.point}: {finding}")
-        for seg_id in [s.id for s in self.plan if s.point == step.point and s.kind != "noise"]:
-            self._segments.pop(seg_id, None)
-        for seg_id in [i for i, t in self._traces.items() if t.record.point == step.point]:
-            del self._traces[seg_id]
+        inputs = [self._point_segments(unit, step.point) for unit in self.units]
+        if not self._several:
+            return [fit(inputs[0])]
+        if self._pool is None:
+            # Spawned, not forked: the engine's process has an event loop, pipes and threads.
+            self._pool = concurrent.futures.ProcessPoolExecutor(
+                max_workers=min(len(self.units), os.cpu_count() or 1),
+                mp_context=multiprocessing.get_context("spawn"),
+            )
+        loop = asyncio.get_running_loop()
+        return list(
+            await asyncio.gather(*(loop.run_in_executor(self._pool, fit, segments) for segments in inputs))
+        )
+
+    async def _fit(self, step: Step) -> None:
+        assert step.point is not None
+        self._mark_running(step.id)
+        self._started(step)
+        results = await self._fit_points(step)
+        path_name = ""
+        for unit, result in zip(self.units, results, strict=True):
+            point = result.to_json()
+            path = unit.dir.segment(step.id)
+            path_name = path.name
+            writer = SegmentWriter(path, station_meta=unit.station_meta, procedure_meta=self._procedure_meta)
+            writer.write_fit_point(self.clock.now_ns(), point)
+            writer.finish()
+            unit.journal.record_point(step.point, point)
+            self.view.point(point)
+            prefix = f"unit {unit.serial} " if self._several else ""
+            for finding in result.findings:
+                self.view.message(f"{prefix}point {step.point}: {finding}")
+        self._mark_done(step.id, path_name)
+        for unit in self.units:
+            for seg_id in [s.id for s in self.plan if s.point == step.point and s.kind != "noise"]:
+                unit.segments.pop(seg_id, None)
+            for seg_id in [i for i, t in unit.traces.items() if t.record.point == step.point]:
+                del unit.traces[seg_id]
 
     def _model(self, step: Step) -> None:
-        self.journal.mark_running(step.id, self.clock.now_ns())
+        self._mark_running(step.id)
         self._started(step)
-        calibration = self.build_calibration()
-        path = self.dir.calibration
-        write_atomic(path, calibration.dumps())
-        self.journal.mark_done(step.id, self.clock.now_ns(), path.name)
+        calibrations = [self.build_calibration(unit) for unit in self.units]
+        for unit, calibration in zip(self.units, calibrations, strict=True):
+            write_atomic(unit.dir.calibration, calibration.dumps())
+        if self._several:
+            write_atomic(self.dir.summary, to_strict_json(self._summary(calibrations)).decode() + "\n")
+        self._mark_done(step.id, self.units[0].dir.calibration.name)
 
-    def build_calibration(self) -> Calibration:
-        points = [self.journal.point(s.point) for s in self.plan if s.kind == "fit" and s.point is not None]
+    def _summary(self, calibrations: Sequence[Calibration]) -> dict[str, Any]:
+        """``summary.json`` of a several-unit campaign (docs/campaign-directory.md)."""
+        start_ns, end_ns = calibrations[0].campaign.start_ns, calibrations[0].campaign.end_ns
+        lab_hours = (end_ns - start_ns) / NS_PER_S / 3600.0
+        units = []
+        for unit, section, calibration in zip(self.units, self.station.units, calibrations, strict=True):
+            failures = calibration.quality_failures()
+            fitted = [p.lever_arm_m.root for p in calibration.points if p.lever_arm_m is not None]
+            units.append(
+                {
+                    "serial": unit.serial,
+                    "model": section.model,
+                    "directory": unit.dir.root.relative_to(self.dir.root).as_posix(),
+                    "status": "quality failed" if failures else "completed",
+                    "failures": failures,
+                    "lever_arm_guess_m": None if section.lever_arm_m is None else list(section.lever_arm_m),
+                    # Elements the fit could not determine (null) are left out of the mean.
+                    "lever_arm_m": _mean_vector(fitted) if fitted else None,
+                }
+            )
+        return {
+            "format": SUMMARY_FORMAT,
+            "campaign": {"start_ns": start_ns, "end_ns": end_ns},
+            "lab_hours": lab_hours,
+            "lab_hours_per_unit": lab_hours / len(units),
+            "units": units,
+        }
+
+    def build_calibration(self, unit: _Unit | None = None) -> Calibration:
+        """The calibration of ``unit`` (the first one by default); its ``campaign`` section is the whole
+        campaign's start and end, the same for every unit."""
+        unit = unit or self.units[0]
+        section = next(s for s in self.station.units if s.serial_number == unit.serial)
+        points = [unit.journal.point(s.point) for s in self.plan if s.kind == "fit" and s.point is not None]
         start_ns, end_ns = self.journal.campaign_span()
         return assemble_calibration(
             [p for p in points if p is not None],
-            imu={"model": self.station.imu.model, "serial": self.station.imu.serial_number},
+            imu={"model": section.model, "serial": section.serial_number},
             station={
                 "latitude_deg": self.station_info.latitude_deg,
                 "height_m": self.station_info.height_m,
@@ -1065,27 +1272,34 @@ class Engine:
             procedure={"name": self.procedure.name, "sha256": self.procedure_sha256},
             campaign={"start_ns": start_ns, "end_ns": max(end_ns, self.clock.now_ns())},
             software_version=self.software_version,
-            noise=self._noise(),
+            noise=self._noise(unit),
             **assembler_kwargs(self.procedure, self.station),
         )
 
-    def _noise(self) -> dict[str, Any] | None:
+    def _noise(self, unit: _Unit) -> dict[str, Any] | None:
         """Allan-deviation noise terms of the procedure's long static record, if it has one."""
         record = self.procedure.noise_record
         noise_ids = [s.id for s in self.plan if s.kind == "noise"]
         if record is None or not noise_ids:
             return None
-        segments = [self._segments[i] for i in noise_ids if i in self._segments]
+        segments = [unit.segments[i] for i in noise_ids if i in unit.segments]
         if not segments:
             # Resumed after the record: it comes from its file.
-            _, _, on_disk = read_campaign_segments(self.data_dir)
+            _, _, on_disk = read_campaign_segments(unit.dir.data)
             segments = [s for s in on_disk if s.record.segment_id in noise_ids]
-        return noise_from_segments(segments, self.station.imu.rate_hz, record.duration_min * 60.0)
+        return noise_from_segments(segments, unit.rate_hz, record.duration_min * 60.0)
 
     def _finish(self) -> EngineResult:
-        path = self.dir.calibration
-        failures = Calibration.load(path).quality_failures()
-        return EngineResult(True, not failures, failures, path)
+        if not self._several:
+            path = self.dir.calibration
+            failures = Calibration.load(path).quality_failures()
+            return EngineResult(True, not failures, failures, path)
+        failures = []
+        for unit in self.units:
+            failures.extend(
+                f"unit {unit.serial}: {f}" for f in Calibration.load(unit.dir.calibration).quality_failures()
+            )
+        return EngineResult(True, not failures, failures, self.dir.summary)
 
     # -- aborts --------------------------------------------------------------------------------------
 
@@ -1120,9 +1334,9 @@ class Engine:
             self.journal.advance_clock(self.clock.now_ns())
 
 
-def _trace(rec: _Recording, record: SegmentRecord) -> TraceArrays:
+def _trace(channel: _Channel, record: SegmentRecord) -> TraceArrays:
     """The recording's one-second means as a reader of its file sees them (the seconds wholly inside)."""
-    rows = rec.trace_rows
+    rows = channel.trace_rows
     return TraceArrays(
         np.array([r[0] for r in rows], dtype=np.int64),
         np.array([r[1] for r in rows], dtype=np.float64).reshape(-1, 3),
@@ -1130,6 +1344,16 @@ def _trace(rec: _Recording, record: SegmentRecord) -> TraceArrays:
         np.array([r[3] for r in rows], dtype=np.float64),
         np.array([r[4] for r in rows], dtype=np.int64),
     ).window(record.start_ns, record.end_ns)
+
+
+def _mean_vector(vectors: Sequence[Sequence[float | None]]) -> list[float | None]:
+    """The element-wise mean of vectors with undetermined (null) elements left out; null where none is."""
+    columns = zip(*vectors, strict=True)
+    means = []
+    for column in columns:
+        known = [v for v in column if v is not None]
+        means.append(sum(known) / len(known) if known else None)
+    return means
 
 
 def look_before_end_s(look_s: float, remaining_s: float, tails_s: Sequence[float]) -> float:

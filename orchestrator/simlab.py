@@ -57,7 +57,7 @@ from simulators.faults import FaultPlan
 from simulators.imu_server import ImuFaults
 from simulators.lab import CHAMBER_MODELS, SimLab
 from simulators.link import BARRIER_READ_POLICY
-from simulators.truth import Truth, default_truth, load_truth, parse_truth
+from simulators.truth import MAX_UNITS, Truth, UnitTruth, default_truth, load_truth, parse_truth, truth_family
 
 # Several world seconds per clock step keep the pty busy without holding much in memory.
 DRY_RUN_MAX_STEP_S = 60.0
@@ -234,6 +234,7 @@ def _new_lab(
     clock: VirtualClock,
     faults: LabFaults | None,
     *,
+    units: list[Truth] | None = None,
     pose: str | None = None,
     chamber: str = "modbus",
     table_profile: str = DEFAULT_TABLE_PROFILE,
@@ -251,6 +252,7 @@ def _new_lab(
         chamber_protocol=chamber,
         table_profile=table_profile,
         imu_layout=imu_layout,
+        units=units,
     )
     lab.fixture.wrong_poses.extend(faults.wrong_poses)
     return lab
@@ -290,14 +292,15 @@ def _operator_for(lab: SimLab, mode: str) -> Operator:
     return fixture if mode == "auto" else PromptedFixture(fixture)
 
 
-def write_truth_at_points(campaign_dir: Path, lab: SimLab, journal: Journal) -> None:
-    """The truth at each fitted point's IMU temperature, in the shape of a calibration.json point."""
+def write_truth_at_points(campaign_dir: Path, lab: SimLab, journal: Journal, unit: int = 0) -> None:
+    """The truth of ``unit`` at each point's IMU temperature it fitted, in the shape of a calibration.json
+    point (``campaign_dir`` and ``journal``: the unit's)."""
     points: list[dict[str, Any]] = []
     for index, point in journal.points():
         temp_c = point.get("imu_temperature_c")
         if temp_c is None:
             continue
-        truth = lab.world.truth_at(float(temp_c))
+        truth = lab.worlds[unit].truth_at(float(temp_c))
         points.append(
             {
                 "index": index,
@@ -330,10 +333,11 @@ async def _run_dry(
         operator = wrap_operator(operator)
     read_policy = LAB_READ_POLICY if lab_timing else BARRIER_READ_POLICY
     devices = build_devices(station, clock, operator=operator, read_policy=read_policy)
-    if not lab_timing:
-        # The simulated IMU's counter starts at 0 with the world: the sample-time anchor is exact.
-        devices.devices.imu.set_anchor(lab.world.start_ns, 0)
-    lab.attach_reader(clock, devices.devices.imu, lab_timing=lab_timing)
+    for k, imu in enumerate(devices.devices.units):
+        if not lab_timing:
+            # The simulated IMU's counter starts at 0 with the world: the sample-time anchor is exact.
+            imu.set_anchor(lab.world.start_ns, 0)
+        lab.attach_reader(clock, imu, lab_timing=lab_timing, unit=k)
     live = Campaign(campaign.dir, campaign.procedure_text, campaign.station_text, campaign.procedure, station)
     scheduler = FaultScheduler(lab, clock, faults.scheduled if faults else ())
     timing = LAB_TIMING if lab_timing else DRY_RUN_TIMING
@@ -341,7 +345,13 @@ async def _run_dry(
         outcome = await run_engine(live, journal, devices, on_step=scheduler.on_step, timing=timing)
     finally:
         scheduler.cancel()
-    write_truth_at_points(campaign.dir, lab, journal)
+    if len(lab.worlds) == 1:
+        write_truth_at_points(campaign.dir, lab, journal)
+        return outcome
+    for k, section in enumerate(station.units):
+        unit_dir = CampaignDir(campaign.dir).unit(section.serial_number)
+        with Journal.open(unit_dir) as unit_journal:
+            write_truth_at_points(unit_dir, lab, unit_journal, unit=k)
     return outcome
 
 
@@ -365,13 +375,16 @@ def run_dry_campaign(
     lab_timing: bool = False,
     table_profile: str = DEFAULT_TABLE_PROFILE,
     imu_layout: str = SIMULATED_LAYOUT,
+    imus: int | None = None,
 ) -> Outcome:
     """A dry-run campaign in ``out_dir``: how it ended; bad input raises before anything is sent to the
     lab. ``on_lab`` sees the simulated lab after the run, before its servers stop (e.g.
     ``lab.table.command_log``); ``wrap_operator`` may stand in for the person (e.g. one who answers a
     pause); ``chamber`` is the simulated chamber's protocol (``modbus``: a Watlow F4T, ``espec_p300``);
     ``lab_timing`` runs the lab's timing (``--lab-timing``); ``table_profile`` is the simulated table's,
-    ``imu_layout`` the simulated IMU's frame layout (sent at the truth's ``rate_hz``)."""
+    ``imu_layout`` the simulated IMU's frame layout (sent at the truth's ``rate_hz``); ``imus`` the
+    number of units on the fixture (by default the truth's ``units``, or one), each with its own truth
+    (:func:`simulators.truth.truth_family`)."""
     if operator not in OPERATOR_MODES:
         raise UsageError(f"--operator {operator!r}: allowed: {', '.join(OPERATOR_MODES)}")
     _check_chamber(chamber)
@@ -380,12 +393,31 @@ def run_dry_campaign(
     proc = load_procedure_text(procedure_text, str(procedure_path))
     check_scheduled_faults(faults, build_plan(proc))
     truth = truth if truth is not None else default_truth()
+    count = imus if imus is not None else len(truth.units or [truth])
+    if not 1 <= count <= MAX_UNITS:
+        raise UsageError(f"--imus {count}: allowed 1 to {MAX_UNITS}")
+    if count > 1 and lab_timing:
+        raise UsageError("--lab-timing simulates one unit: leave out --imus")
+    try:
+        family = truth_family(truth, count, seed)
+    except ValueError as exc:
+        raise UsageError(f"--imus {count}: {exc}") from None
+    if count > 1:
+        units = [UnitTruth(imu=t.imu, gyro=t.gyro, accel=t.accel) for t in family]
+        truth = Truth(thermal=truth.thermal, table=truth.table, station=truth.station, units=units)
     truth_text = truth.to_yaml()
 
     async def main() -> Outcome:
         clock = VirtualClock(epoch_ns, max_step_s=DRY_RUN_MAX_STEP_S)
         lab = _new_lab(
-            truth, seed, clock, faults, chamber=chamber, table_profile=table_profile, imu_layout=imu_layout
+            family[0],
+            seed,
+            clock,
+            faults,
+            chamber=chamber,
+            table_profile=table_profile,
+            imu_layout=imu_layout,
+            units=family,
         )
         await lab.start()
         try:
@@ -396,6 +428,11 @@ def run_dry_campaign(
             campaign = Campaign(out_dir, procedure_text, station_text, proc, station)
             write_campaign_inputs(campaign)
             write_atomic(CampaignDir(out_dir).truth, truth_text)
+            if count > 1:
+                for unit in family:
+                    unit_dir = CampaignDir(out_dir).unit(unit.imu.serial)
+                    unit_dir.mkdir(parents=True, exist_ok=True)
+                    write_atomic(CampaignDir(unit_dir).truth, unit.to_yaml())
             setup_logging(out_dir)
             journal = Journal.create(
                 out_dir,
@@ -444,6 +481,7 @@ def dry_run(
     lab_timing: bool = False,
     table_profile: str = DEFAULT_TABLE_PROFILE,
     imu_layout: str = SIMULATED_LAYOUT,
+    imus: int | None = None,
 ) -> Outcome:
     """``fogcal dry-run``."""
     truth = load_truth(truth_path) if truth_path is not None else None
@@ -458,6 +496,7 @@ def dry_run(
         lab_timing=lab_timing,
         table_profile=table_profile,
         imu_layout=imu_layout,
+        imus=imus,
     )
 
 
@@ -492,11 +531,13 @@ def resume_dry_run(campaign: Campaign, journal: Journal, *, faults: LabFaults | 
     async def main() -> Outcome:
         clock = VirtualClock(start_ns, max_step_s=DRY_RUN_MAX_STEP_S)
         # The restarted lab has the chamber and the table the campaign's station file names.
+        family = truth.unit_truths()
         lab = _new_lab(
-            truth,
+            family[0],
             world_seed,
             clock,
             faults,
+            units=family,
             pose=pose,
             chamber=chamber.protocol,
             table_profile=table.profile,

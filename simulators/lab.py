@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import asyncio
 import contextlib
+from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
 
@@ -52,6 +53,9 @@ WATCHDOG_MAX_S = 65.535
 REALTIME_TICK_REAL_S = 0.01
 IMU_MAX_BURST_S = 0.5
 CONTROLLER_TICK_S = 0.01
+# Unit k > 0 of a several-unit lab has its own noise: world seed = seed + k·UNIT_SEED_STRIDE (unit 0 keeps
+# the lab's seed, so that a lab of one unit is the one-unit lab).
+UNIT_SEED_STRIDE = 7_919
 # The simulated chamber controllers, by the station file's chamber.protocol.
 CHAMBER_MODELS = {"modbus": "simulated Watlow F4T chamber", "espec_p300": "simulated ESPEC P-300 chamber"}
 
@@ -73,13 +77,23 @@ class SimLab:
         chamber_protocol: str = "modbus",
         table_profile: str = DEFAULT_TABLE_PROFILE,
         imu_layout: str = SIMULATED_LAYOUT,
+        units: Sequence[Truth] | None = None,
     ) -> None:
+        """``units``: the truths of several units on the fixture (``truth`` is then the first's lab:
+        thermal, table and station); each unit has a world of its own that follows the first world's
+        chamber, table and fixture commands, and an IMU server of its own (``imu_faults``: the first
+        unit's)."""
         if chamber_protocol not in CHAMBER_MODELS:
             raise ValueError(f"chamber protocol {chamber_protocol!r}; simulated: {', '.join(CHAMBER_MODELS)}")
         self.truth = truth
         self.seed = seed
         self.clock = clock
-        self.world = World(truth, seed, clock.now_ns() if start_ns is None else start_ns)
+        start = clock.now_ns() if start_ns is None else start_ns
+        unit_truths = list(units) if units is not None else [truth]
+        self.worlds = [World(t, seed + k * UNIT_SEED_STRIDE, start) for k, t in enumerate(unit_truths)]
+        self.world = self.worlds[0]
+        for follower in self.worlds[1:]:
+            self.world.add_follower(follower)
         if initial_pose is not None:
             self.world.set_pose(self.world.start_ns, initial_pose)
         self.chamber_protocol = chamber_protocol
@@ -104,7 +118,11 @@ class SimLab:
             tick_s=_realtime_tick_s(clock, CONTROLLER_TICK_S),
         )
         self.table_profile = table_profile
-        self.imu = SerialImuServer(self.world, imu_layout, faults=imu_faults)
+        self.imus = [
+            SerialImuServer(world, imu_layout, faults=imu_faults if k == 0 else None)
+            for k, world in enumerate(self.worlds)
+        ]
+        self.imu = self.imus[0]
         # A layout file is named by its absolute path: the station file is read from another directory.
         self.imu_layout = (
             imu_layout if imu_layout in builtin_profiles("imu") else str(Path(imu_layout).resolve())
@@ -121,14 +139,19 @@ class SimLab:
         self.table_port = await self.table.start_tcp("127.0.0.1", 0)
         self.fixture_port = await self.fixture.start("127.0.0.1", 0)
 
-    def attach_reader(self, clock: VirtualClock, reader: ImuSource, *, lab_timing: bool = False) -> None:
-        """Connect a dry-run's ``reader`` to the simulated IMU: through the byte barrier, or with
-        ``lab_timing`` late by a seeded latency and jitter (see :mod:`simulators.link`)."""
+    def attach_reader(
+        self, clock: VirtualClock, reader: ImuSource, *, lab_timing: bool = False, unit: int = 0
+    ) -> None:
+        """Connect a dry-run's ``reader`` to simulated IMU ``unit``: through the byte barrier, or with
+        ``lab_timing`` late by a seeded latency and jitter (see :mod:`simulators.link`; the first unit's
+        only)."""
         if lab_timing:
+            if unit != 0:
+                raise ValueError("--lab-timing simulates one unit")
             self._link = LatencyLink(clock, self.imu, reader, seed=self.seed)
             self._link.start()
         else:
-            attach_barrier(clock, self.imu, reader)
+            attach_barrier(clock, self.imus[unit], reader)
 
     def start_realtime_imu(self) -> None:
         """Emit IMU frames as the (scaled real-time) clock passes, like a free-running device: the world
@@ -152,7 +175,8 @@ class SimLab:
         for stop in (self.fixture.stop, self.table.stop, self.chamber.stop):
             with contextlib.suppress(Exception):
                 await stop()
-        self.imu.close()
+        for imu in self.imus:
+            imu.close()
 
     def station(self, *, name: str = "fogcal simulated station", clock_speed: float = 1.0) -> dict[str, Any]:
         """The station file of this lab (docs/station.md): real transports pointing at the simulators."""
@@ -164,16 +188,25 @@ class SimLab:
         }
         if s.gravity_mps2 is not None:
             station["gravity_mps2"] = s.gravity_mps2
+        units = [
+            {
+                "model": world.truth.imu.model,
+                "serial_number": world.truth.imu.serial,
+                "rate_hz": world.truth.imu.rate_hz,
+                "transport": {"kind": "serial", "port": imu.slave_path, "baudrate": SERIAL_BAUDRATE},
+                "frame_layout": self.imu_layout,
+                "cabled": False,
+            }
+            for world, imu in zip(self.worlds, self.imus, strict=True)
+        ]
+        if len(units) > 1:
+            for unit, world in zip(units, self.worlds, strict=True):
+                # The fixture's drawing: where each seat is.
+                unit["lever_arm_m"] = list(world.truth.imu.lever_arm_m)
+        under_test: dict[str, Any] = {"imu": units[0]} if len(units) == 1 else {"imus": units}
         station.update(
             {
-                "imu": {
-                    "model": self.truth.imu.model,
-                    "serial_number": self.truth.imu.serial,
-                    "rate_hz": self.truth.imu.rate_hz,
-                    "transport": {"kind": "serial", "port": self.imu.slave_path, "baudrate": SERIAL_BAUDRATE},
-                    "frame_layout": self.imu_layout,
-                    "cabled": False,
-                },
+                **under_test,
                 "chamber": {
                     "model": CHAMBER_MODELS[self.chamber_protocol],
                     "serial_number": "SIM-CHAMBER-1",

@@ -178,6 +178,12 @@ class World:
             self._filter = (decay, warmup, block)
         self._cache_n0 = 0
         self._cache: ImuTruthSamples | None = None
+        self._followers: list[World] = []
+
+    def add_follower(self, world: World) -> None:
+        """Another unit on the same fixture: every chamber, table and fixture command given to this world
+        is given to ``world`` too (its own air noise and IMU; the servers talk to this world only)."""
+        self._followers.append(world)
 
     # bookkeeping --------------------------------------------------------------------------------
     def _command_time(self, t_ns: int, what: str) -> int:
@@ -219,17 +225,23 @@ class World:
         t_ns = self._command_time(t_ns, "chamber set point")
         self._thermal.set_setpoint(t_ns, float(setpoint_c))
         self._invalidate_after(t_ns)
+        for world in self._followers:
+            world.set_chamber_setpoint(t_ns, setpoint_c)
 
     def set_chamber_mode(self, t_ns: int, mode: str) -> None:
         t_ns = self._command_time(t_ns, "chamber mode")
         self._thermal.set_mode(t_ns, mode)
         self._invalidate_after(t_ns)
+        for world in self._followers:
+            world.set_chamber_mode(t_ns, mode)
 
     def set_chamber_alarm(self, t_ns: int, alarm: int) -> None:
         t_ns = self._command_time(t_ns, "chamber alarm")
         if alarm < 0:
             raise ValueError(f"alarm must be >= 0 (got {alarm})")
         self._alarms.append((t_ns, int(alarm)))
+        for world in self._followers:
+            world.set_chamber_alarm(t_ns, alarm)
 
     def chamber_state(self, t_ns: int) -> ChamberTruth:
         t_ns = self._query_time(t_ns)
@@ -245,26 +257,36 @@ class World:
     def table_enable(self, t_ns: int, enabled: bool) -> None:
         t_ns = self._command_time(t_ns, "table enable")
         self._table.set_enabled(t_ns, enabled)
+        for world in self._followers:
+            world.table_enable(t_ns, enabled)
 
     def table_rate(self, t_ns: int, rate_dps: float, accel_dps2: float) -> None:
         t_ns = self._command_time(t_ns, "table rate")
         self._table.command_rate(t_ns, float(rate_dps), float(accel_dps2))
         self._invalidate_after(t_ns)
+        for world in self._followers:
+            world.table_rate(t_ns, rate_dps, accel_dps2)
 
     def table_position(self, t_ns: int, angle_deg: float, max_rate_dps: float, accel_dps2: float) -> None:
         t_ns = self._command_time(t_ns, "table position")
         self._table.command_position(t_ns, float(angle_deg), float(max_rate_dps), float(accel_dps2))
         self._invalidate_after(t_ns)
+        for world in self._followers:
+            world.table_position(t_ns, angle_deg, max_rate_dps, accel_dps2)
 
     def table_stop(self, t_ns: int, accel_dps2: float) -> None:
         t_ns = self._command_time(t_ns, "table stop")
         self._table.command_stop(t_ns, float(accel_dps2))
         self._invalidate_after(t_ns)
+        for world in self._followers:
+            world.table_stop(t_ns, accel_dps2)
 
     def table_fault(self, t_ns: int, code: int) -> None:
         t_ns = self._command_time(t_ns, "table fault")
         self._table.set_fault(t_ns, int(code))
         self._invalidate_after(t_ns)
+        for world in self._followers:
+            world.table_fault(t_ns, code)
 
     def table_state(self, t_ns: int) -> TableTruth:
         return self._table.status(self._query_time(t_ns))
@@ -280,6 +302,8 @@ class World:
             self._thermal.open_door(t_ns)
         self._poses.append((t_ns, pose))
         self._invalidate_after(t_ns)
+        for world in self._followers:
+            world.set_pose(t_ns, pose)
 
     def pose_at(self, t_ns: int) -> str:
         t_ns = self._query_time(t_ns)

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import json
+import math
 from pathlib import Path
 from typing import Any
 
@@ -40,6 +42,7 @@ from orchestrator.report.timeline import event_text, stops_of, timeline_start_ns
 from procedures.model.tempmodel import TemperatureModel
 
 TEMPLATE_NAME = "report.html.j2"
+SUMMARY_TEMPLATE_NAME = "summary.html.j2"
 
 
 _NOISE_SOURCES = {
@@ -255,8 +258,37 @@ def render_report(campaign_dir: str | Path) -> str:
     return _environment().get_template(TEMPLATE_NAME).render(**context)
 
 
+def render_summary(campaign_dir: str | Path) -> str:
+    """The summary page of a several-unit campaign: its lab time and each unit's status and links."""
+    files = CampaignDir(campaign_dir)
+    notes: list[str] = []
+    summary: dict[str, Any] = {"lab_hours": math.nan, "lab_hours_per_unit": math.nan, "units": []}
+    try:
+        summary = json.loads(files.summary.read_text(encoding="utf-8"))
+    except (OSError, ValueError) as error:
+        notes.append(f"{files.summary.name}: {error}")
+    campaign = load_campaign(campaign_dir)
+    meta = campaign.meta or {}
+    context = {
+        "dry_run": campaign.dry_run,
+        "procedure": meta.get("procedure_name", "unknown"),
+        "station": (campaign.station or {}).get("name", "unknown"),
+        "lab_hours": summary["lab_hours"],
+        "lab_hours_per_unit": summary["lab_hours_per_unit"],
+        "units": summary["units"],
+        "notes": notes,
+    }
+    return _environment().get_template(SUMMARY_TEMPLATE_NAME).render(**context)
+
+
 def write_report(campaign_dir: str | Path) -> Path:
-    """Write ``campaign_dir/report.html`` (atomically) and return its path."""
-    path = CampaignDir(campaign_dir).report
-    write_atomic(path, render_report(campaign_dir))
-    return path
+    """Write ``campaign_dir/report.html`` (atomically) and return its path. A campaign of several units
+    gets each unit's report in its directory and a summary page linking to them."""
+    files = CampaignDir(campaign_dir)
+    if not files.units.is_dir():
+        write_atomic(files.report, render_report(campaign_dir))
+        return files.report
+    for unit_dir in sorted(p for p in files.units.iterdir() if CampaignDir(p).is_campaign()):
+        write_report(unit_dir)
+    write_atomic(files.report, render_summary(campaign_dir))
+    return files.report

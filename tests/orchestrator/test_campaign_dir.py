@@ -47,8 +47,9 @@ def test_the_object_names_every_documented_file() -> None:
         "report.html",
         "truth.yaml",
         "truth_at_points.json",
+        "summary.json",
     }
-    assert folder_names == {"data", "incomplete", "superseded"}
+    assert folder_names == {"data", "incomplete", "superseded", "units"}
     documented = (ROOT / "docs" / "campaign-directory.md").read_text(encoding="utf-8")
     for name in file_names | folder_names:
         assert name in documented, name
