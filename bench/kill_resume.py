@@ -1,6 +1,6 @@
 """Kill test (issue 6): SIGKILL a ``fogcal dry-run`` at random instants, resume, and check what survived.
 
-    python bench/kill_resume.py [--trials N] [--seed S] [--procedure quick]
+    python bench/kill_resume.py [--trials N] [--seed S] [--procedure quick] [--imus N]
 
 An uninterrupted reference dry-run is made first. Each trial starts the same dry-run and kills it at a
 seeded random instant: a plan step drawn at random, 0 to 2 s (wall, drawn too) after the step starts, so
@@ -14,6 +14,9 @@ and:
 - every point fitted before any later kill is unchanged in the final ``calibration.json``;
 - every ``data/*.mcap`` opens with the indexed reader, no segment is recorded twice, and no partial
   file is left in ``data/``.
+
+With ``--imus N`` every dry-run simulates N units: each unit's points and ``data/`` are checked so, in
+its own directory (``units/<serial>/``).
 
 Runs outside CI (a trial costs about two dry-runs).
 """
@@ -48,6 +51,8 @@ RESUME_LIMIT = 10
 TIMEOUT_S = 3600.0
 # The kill lands this long (at most, uniformly) after the chosen step starts: inside most steps.
 MAX_DELAY_S = 2.0
+# Issue 15: a kill -9 during a dry-run of four units, then resume, completes every unit.
+FOUR_UNITS = 4
 
 
 def fogcal(*args: str | Path) -> list[str]:
@@ -56,29 +61,51 @@ def fogcal(*args: str | Path) -> list[str]:
     return [*entry, *map(str, args)]
 
 
-def points(directory: Path) -> dict[int, str]:
-    """calibration.json's points as canonical JSON text, by index."""
-    data = json.loads(CampaignDir(directory).calibration.read_text(encoding="utf-8"))
-    return {p["index"]: json.dumps(p, sort_keys=True) for p in data["points"]}
+def unit_dirs(directory: Path) -> list[tuple[str, Path]]:
+    """Each unit's campaign directory with its label: ``units/<serial>/`` of a several-unit campaign,
+    or the campaign itself (label empty)."""
+    units = CampaignDir(directory).units
+    if not units.is_dir():
+        return [("", directory)]
+    return [(f"{p.name} ", p) for p in sorted(units.iterdir()) if p.is_dir()]
 
 
-def journal_points(directory: Path) -> dict[int, str]:
-    """The points the journal holds now (as another process sees them)."""
-    path = CampaignDir(directory).journal
-    if not path.exists():
-        return {}
-    db = sqlite3.connect(f"file:{path}?mode=ro", uri=True)
-    try:
-        rows = db.execute("SELECT point, result FROM points WHERE superseded = 0").fetchall()
-    except sqlite3.OperationalError:
-        return {}
-    finally:
-        db.close()
-    return {int(index): json.dumps(json.loads(result), sort_keys=True) for index, result in rows}
+def points(directory: Path) -> dict[str, str]:
+    """Every unit's calibration.json points as canonical JSON text, by unit and index (``SIM-0002 p1``)."""
+    out: dict[str, str] = {}
+    for label, unit in unit_dirs(directory):
+        data = json.loads(CampaignDir(unit).calibration.read_text(encoding="utf-8"))
+        out.update({f"{label}p{p['index']}": json.dumps(p, sort_keys=True) for p in data["points"]})
+    return out
+
+
+def journal_points(directory: Path) -> dict[str, str]:
+    """The points every unit's journal holds now (as another process sees them), keyed as :func:`points`."""
+    out: dict[str, str] = {}
+    for label, unit in unit_dirs(directory):
+        path = CampaignDir(unit).journal
+        if not path.exists():
+            continue
+        db = sqlite3.connect(f"file:{path}?mode=ro", uri=True)
+        try:
+            rows = db.execute("SELECT point, result FROM points WHERE superseded = 0").fetchall()
+        except sqlite3.OperationalError:
+            continue
+        finally:
+            db.close()
+        out.update(
+            {f"{label}p{index}": json.dumps(json.loads(result), sort_keys=True) for index, result in rows}
+        )
+    return out
 
 
 def data_problems(directory: Path) -> list[str]:
-    """What is wrong with ``data/``: files that do not open indexed, segments recorded twice, partials."""
+    """What is wrong with each unit's ``data/``: files that do not open indexed, segments recorded twice,
+    partials."""
+    return [f"{label}{problem}" for label, unit in unit_dirs(directory) for problem in _data_problems(unit)]
+
+
+def _data_problems(directory: Path) -> list[str]:
     problems: list[str] = []
     ids: Counter[str] = Counter()
     data = CampaignDir(directory).data
@@ -103,7 +130,7 @@ def data_problems(directory: Path) -> list[str]:
 class Trial:
     index: int
     kills: list[str] = field(default_factory=list)
-    points_at_kills: list[dict[int, str]] = field(default_factory=list)
+    points_at_kills: list[dict[str, str]] = field(default_factory=list)
     exit_codes: list[int] = field(default_factory=list)
     problems: list[str] = field(default_factory=list)
 
@@ -163,8 +190,8 @@ def run_until(argv: list[str], directory: Path, kill: KillAt | None) -> int | No
 class Reference:
     """The uninterrupted run's points: as the journal holds them and as calibration.json has them."""
 
-    journal: dict[int, str]
-    calibration: dict[int, str]
+    journal: dict[str, str]
+    calibration: dict[str, str]
 
 
 def pending_steps(directory: Path, plan_ids: list[str]) -> list[str]:
@@ -186,10 +213,13 @@ def run_trial(
     rng: random.Random,
     p_kill: float,
     max_kills: int,
+    imus: int = 1,
 ) -> Trial:
     trial = Trial(index)
     kill = KillAt(rng.choice(plan_ids), rng.uniform(0.0, MAX_DELAY_S))
-    code = run_until(fogcal("dry-run", "--procedure", procedure, "--out", out), out, kill)
+    code = run_until(
+        fogcal("dry-run", "--procedure", procedure, "--imus", str(imus), "--out", out), out, kill
+    )
     if code is not None:
         # Finished before the kill (the last steps are short): an uninterrupted run, checked as one.
         trial.exit_codes.append(code)
@@ -241,7 +271,7 @@ def run_trial(
 
 
 def kill_resume(
-    trials: int, seed: int, procedure: str, p_kill: float, max_kills: int, keep: Path | None
+    trials: int, seed: int, procedure: str, p_kill: float, max_kills: int, keep: Path | None, imus: int = 1
 ) -> list[Trial]:
     base = Path(tempfile.mkdtemp(prefix="fogcal-kill-resume-")) if keep is None else keep
     base.mkdir(parents=True, exist_ok=True)
@@ -250,7 +280,7 @@ def kill_resume(
         reference_dir = base / "reference"
         start = time.monotonic()
         done = subprocess.run(
-            fogcal("dry-run", "--procedure", procedure, "--out", reference_dir),
+            fogcal("dry-run", "--procedure", procedure, "--imus", str(imus), "--out", reference_dir),
             stdin=subprocess.DEVNULL,
             capture_output=True,
             text=True,
@@ -262,7 +292,8 @@ def kill_resume(
             raise SystemExit(f"reference dry-run failed (exit {done.returncode}): {done.stderr.strip()}")
         reference = Reference(journal_points(reference_dir), points(reference_dir))
         print(
-            f"reference dry-run of {procedure}: {wall_s:.1f} s wall, {len(reference.calibration)} points",
+            f"reference dry-run of {procedure}, {imus} unit(s): {wall_s:.1f} s wall, "
+            f"{len(reference.calibration)} points",
             flush=True,
         )
         plan_ids = [step.id for step in build_plan(load_procedure_text(read_text(path), str(path)))]
@@ -270,7 +301,15 @@ def kill_resume(
         results: list[Trial] = []
         for index in range(trials):
             trial = run_trial(
-                index, base / f"trial-{index:03d}", procedure, plan_ids, reference, rng, p_kill, max_kills
+                index,
+                base / f"trial-{index:03d}",
+                procedure,
+                plan_ids,
+                reference,
+                rng,
+                p_kill,
+                max_kills,
+                imus,
             )
             results.append(trial)
             verdict = "ok" if trial.passed else "FAILED: " + "; ".join(trial.problems)
@@ -288,11 +327,14 @@ def kill_resume(
 
 
 def run(quick: bool) -> list[Result]:
-    """Benchmark-suite entry point: 3 trials of quick.yaml (``quick``) or 20."""
-    trials = 3 if quick else 20
-    results = kill_resume(trials, 1, "quick", 0.3, 3, None)
-    intact = sum(t.passed for t in results)
-    return [Result.against(f"kill -9 and resume: campaigns intact of {trials}", intact, "", f">= {trials}")]
+    """Benchmark-suite entry point: 3 trials of quick.yaml (``quick``) or 20, then of four units 2 or 5."""
+    figures = []
+    for imus, trials in ((1, 3 if quick else 20), (FOUR_UNITS, 2 if quick else 5)):
+        results = kill_resume(trials, 1, "quick", 0.3, 3, None, imus)
+        intact = sum(t.passed for t in results)
+        name = f"kill -9 and resume, {imus} unit(s): campaigns intact of {trials}"
+        figures.append(Result.against(name, intact, "", f">= {trials}"))
+    return figures
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -307,10 +349,13 @@ def main(argv: list[str] | None = None) -> int:
     )
     parser.add_argument("--max-kills", type=int, default=3, help="most kills per trial (default 3)")
     parser.add_argument("--keep", type=Path, help="keep the campaign directories here")
+    parser.add_argument("--imus", type=int, default=1, help="units of each dry-run (default 1)")
     args = parser.parse_args(argv)
     if args.trials < 1 or not 0.0 <= args.kill_resume <= 1.0 or args.max_kills < 1:
         parser.error("--trials >= 1, 0 <= --kill-resume <= 1, --max-kills >= 1")
-    results = kill_resume(args.trials, args.seed, args.procedure, args.kill_resume, args.max_kills, args.keep)
+    results = kill_resume(
+        args.trials, args.seed, args.procedure, args.kill_resume, args.max_kills, args.keep, args.imus
+    )
     intact = sum(t.passed for t in results)
     print(f"campaigns completed with every earlier point intact: {intact} of {len(results)}")
     print(

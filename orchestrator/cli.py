@@ -129,11 +129,18 @@ def _cmd_dry_run(args: argparse.Namespace) -> int:
 
 def _cmd_resume(args: argparse.Namespace) -> int:
     """A dry-run restarts its simulated lab, a lab run reconnects to the station."""
-    from orchestrator.commands import open_campaign_for_resume, resume_lab_run
+    from orchestrator.commands import (
+        open_campaign_for_resume,
+        refresh_summary,
+        resume_lab_run,
+        unit_campaign_for_resume,
+    )
 
-    opened = open_campaign_for_resume(args.dir, remeasure=args.remeasure)
+    # With --unit the unit's own campaign directory is resumed, as a campaign of one unit.
+    directory = args.dir if args.unit is None else unit_campaign_for_resume(args.dir, args.unit)
+    opened = open_campaign_for_resume(directory, remeasure=args.remeasure)
     if opened is None:
-        return say_outcome(Outcome.nothing_to_do(args.dir))
+        return say_outcome(Outcome.nothing_to_do(directory))
     campaign, journal = opened
     with journal:
         if journal.meta()["dry_run"]:
@@ -143,7 +150,13 @@ def _cmd_resume(args: argparse.Namespace) -> int:
             outcome = resume_dry_run(campaign, journal)
         else:
             outcome = resume_lab_run(campaign, journal)
-    return _campaign_ended(outcome)
+    code = _campaign_ended(outcome)
+    if args.unit is not None and outcome.ran_to_the_end:
+        from orchestrator.report import write_report
+
+        print(f"fogcal: summary: {refresh_summary(args.dir)}")
+        print(f"fogcal: report: {write_report(args.dir)}")
+    return code
 
 
 def _cmd_status(args: argparse.Namespace) -> int:
@@ -318,6 +331,11 @@ def build_parser() -> argparse.ArgumentParser:
     p = add("resume", _cmd_resume, "Resume an interrupted campaign where it stopped.")
     p.add_argument("dir", type=_existing_dir, help="campaign directory")
     p.add_argument("--remeasure", type=int, metavar="POINT", help="measure completed point POINT again")
+    p.add_argument(
+        "--unit",
+        metavar="SERIAL",
+        help="of a campaign of several units: measure what unit SERIAL missed when it failed",
+    )
 
     p = add("status", _cmd_status, "Show a campaign's progress.")
     p.add_argument("dir", type=_existing_dir, help="campaign directory")

@@ -63,6 +63,7 @@ from orchestrator.engine import (
 from orchestrator.journal import Event, Journal
 from orchestrator.logs import log_to_file, module_warnings_to
 from orchestrator.outcome import Outcome
+from orchestrator.summary import write_summary
 from orchestrator.terminal_operator import TerminalOperator
 from orchestrator.view import View, make_view
 from procedures.estimate.earth import normal_gravity_mps2
@@ -445,6 +446,36 @@ def open_unit_campaigns(campaign: Campaign, journal: Journal) -> list[tuple[Path
             unit_journal.close()
         raise
     return opened
+
+
+def unit_campaign_for_resume(campaign_dir: Path, serial: str) -> Path:
+    """``fogcal resume DIR --unit SERIAL``: the unit's own campaign directory, its clock moved on to the
+    campaign's latest time, so that what it measures now comes after what the others measured."""
+    campaign = load_campaign_dir(campaign_dir)
+    serials = [unit.serial_number for unit in campaign.station.units]
+    if len(serials) < 2 or serial not in serials:
+        listed = ", ".join(serials) if len(serials) > 1 else "none: the campaign has one unit"
+        raise UsageError(f"--unit {serial}: not a unit of {campaign_dir} (units: {listed})")
+    unit_dir = CampaignDir(campaign_dir).unit(serial)
+    if not CampaignDir(unit_dir).is_campaign():
+        raise UsageError(f"--unit {serial}: {unit_dir} holds no campaign yet; resume {campaign_dir} first")
+    with Journal.open(campaign_dir) as journal, Journal.open(unit_dir) as unit_journal:
+        unit_journal.advance_clock(journal.last_time_ns())
+    return unit_dir
+
+
+def refresh_summary(campaign_dir: Path) -> Path:
+    """Write ``summary.json`` again from the units' directories (after a unit was resumed on its own);
+    a unit still without calibration keeps the reason it failed, from the campaign's journal."""
+    campaign = load_campaign_dir(campaign_dir)
+    with Journal.open(campaign_dir) as journal:
+        start_ns, end_ns = journal.campaign_span()
+        failures = {
+            str(event.detail["unit"]): str(event.detail.get("message", ""))
+            for event in journal.events()
+            if event.kind == "fault" and "unit" in event.detail
+        }
+    return write_summary(campaign_dir, campaign.station, start_ns, end_ns, failures)
 
 
 # -- running -------------------------------------------------------------------------------------------

@@ -43,11 +43,9 @@ from drivers.station import Station
 from drivers.table import RateTable, TableControllerFrozen, TableError, TableFault, TableState
 from orchestrator.campaign_dir import (
     INCOMPLETE_DIR,
-    SUMMARY_FORMAT,
     CampaignDir,
     is_segment_file,
     move_aside,
-    to_strict_json,
     write_atomic,
 )
 from orchestrator.journal import Journal, JournalError
@@ -55,6 +53,7 @@ from orchestrator.mcapio import read_campaign_segments
 from orchestrator.recorder import RecorderError, SegmentSink, SegmentWriter
 from orchestrator.recorder_process import RecorderProcess
 from orchestrator.soak import SoakCriteria, SoakMonitor, SoakState, slope_is_resolvable
+from orchestrator.summary import write_summary
 from orchestrator.view import View
 from procedures.estimate.earth import pose_from_up
 from procedures.estimate.fit import PointResult, fit_point
@@ -84,6 +83,8 @@ MIN_TAIL_LOOK_S = 1.0
 MOVE_TIMEOUT_S = 300.0
 STOP_TIMEOUT_S = 120.0
 CHAMBER_POLL_DURING_SEGMENTS_S = 10.0
+# A unit of several that sends less than this fraction of its rate over a recording has lost its link.
+SILENT_FRACTION = 0.5
 
 
 class CampaignStopped(Resumable):
@@ -239,6 +240,8 @@ class _Unit:
     segments: dict[str, Segment] = field(default_factory=dict)
     traces: dict[str, Segment] = field(default_factory=dict)
     recorder: RecorderProcess | None = None
+    # Why the unit dropped out of this run (its link lost, its frames lost): the others go on without it.
+    failure: str | None = None
 
 
 @dataclass
@@ -268,6 +271,8 @@ class _Recording:
     retries0: int = 0
     reconnects0: int = 0
     failed: bool = False
+    # The channel of each recorded unit, by the unit's index in the station.
+    by_unit: dict[int, _Channel] = field(default_factory=dict)
 
 
 class Engine:
@@ -351,9 +356,6 @@ class Engine:
             )
             for link, section in zip(links, station.units, strict=True)
         ]
-        # The journals a step is marked in: each unit's when they are apart, the campaign's last, so that
-        # a step the campaign's journal has done is done in every unit's.
-        self._journals = [*(u.journal for u in self.units if u.journal is not journal), journal]
         self._pool: concurrent.futures.ProcessPoolExecutor | None = None
         self._procedure_meta = {"name": procedure.name, "sha256": procedure_sha256}
         for k, unit in enumerate(self.units):
@@ -366,12 +368,35 @@ class Engine:
     def _several(self) -> bool:
         return len(self.units) > 1
 
+    @property
+    def _active(self) -> list[_Unit]:
+        """The units still measured in this run."""
+        return [unit for unit in self.units if unit.failure is None]
+
+    @property
+    def _journals(self) -> list[Journal]:
+        """The journals a step is marked in: each active unit's when they are apart, the campaign's last,
+        so that a step the campaign's journal has done is done in every active unit's."""
+        return [*(u.journal for u in self._active if u.journal is not self.journal), self.journal]
+
+    def _fail_unit(self, unit: _Unit, reason: str) -> None:
+        """Take ``unit`` out of the campaign: the others go on; ``fogcal resume DIR --unit SERIAL``
+        measures what it missed. Without a unit left the campaign stops."""
+        unit.failure = reason
+        log.warning("unit %s failed: %s", unit.serial, reason)
+        self.journal.log_event(self.clock.now_ns(), "fault", {"unit": unit.serial, "message": reason})
+        self.view.message(f"unit {unit.serial} failed: {reason}; the other units go on")
+        if not self._active:
+            raise CampaignStopped(f"every unit failed; the last: unit {unit.serial}: {reason}")
+
     def _on_imu_block(self, k: int, block: ImuBlock) -> None:
         self.units[k].recent.append(block)
         rec = self._recording
         if rec is None or rec.failed:
             return
-        channel = rec.channels[k]
+        channel = rec.by_unit.get(k)
+        if channel is None:
+            return
         try:
             if rec.full_rate:
                 channel.writer.write_imu(block)
@@ -387,8 +412,9 @@ class Engine:
 
     def _on_imu_raw(self, k: int, data: bytes) -> None:
         rec = self._recording
-        if rec is not None and rec.full_rate and self._record_raw:
-            self._record(rec, rec.channels[k].writer.write_raw, self.clock.now_ns(), data)
+        channel = rec.by_unit.get(k) if rec is not None else None
+        if rec is not None and channel is not None and rec.full_rate and self._record_raw:
+            self._record(rec, channel.writer.write_raw, self.clock.now_ns(), data)
 
     def _record_all(self, rec: _Recording | None, method: str, *args: Any) -> None:
         """One write of what the units share (table, chamber, operator) to every unit's file."""
@@ -556,7 +582,7 @@ class Engine:
         if self._several:
             self.journal.mark_running(recorded.id, now_ns)
         channels = []
-        for unit in self.units:
+        for unit in self._active:
             attempts = unit.journal.mark_running(recorded.id, now_ns)
             name = recorded.id if attempts <= 1 else f"{recorded.id}/attempt{attempts}"
             assert unit.recorder is not None, "segments are recorded only while the engine runs"
@@ -578,6 +604,7 @@ class Engine:
             soak=soak,
             retries0=self._retries_counter(),
             reconnects0=self._reconnects_counter(),
+            by_unit={self.units.index(channel.unit): channel for channel in channels},
         )
         self._recording = rec
         if announce:
@@ -587,7 +614,7 @@ class Engine:
     def _complete(self, rec: _Recording) -> None:
         """End a recording that is not a measurement and mark its step done with its file."""
         ended = self._end(rec)
-        self._mark_done(rec.step.id, ended[0][1].name)
+        self._mark_done(rec.step.id, ended[0][2].name)
 
     def _mark_done(self, step_id: str, file: str | None) -> None:
         """The step is done in every journal; each unit's file of it has the same name in its ``data/``."""
@@ -629,18 +656,24 @@ class Engine:
             reconnects=self._reconnects_counter() - rec.reconnects0,
         )
 
-    def _end(self, rec: _Recording) -> list[tuple[SegmentRecord, Path]]:
-        """Finish every unit's file of the recording: each unit's record and file, in the units' order."""
+    def _end(self, rec: _Recording) -> list[tuple[_Channel, SegmentRecord, Path]]:
+        """Finish every unit's file of the recording: each active unit's channel, record and file, in the
+        units' order. The file of a unit that failed during the recording is set aside."""
         self._raise_on_fault()
         records = [self._record_for(rec, channel) for channel in rec.channels]
         for channel, record in zip(rec.channels, records, strict=True):
             channel.writer.write_segment(record)
-        ended = [
-            (record, channel.writer.finish()) for channel, record in zip(rec.channels, records, strict=True)
-        ]
+        paths = [channel.writer.finish() for channel in rec.channels]
         self._recording = None
-        for channel, (record, _) in zip(rec.channels, ended, strict=True):
+        ended = []
+        for channel, record, path in zip(rec.channels, records, paths, strict=True):
             unit = channel.unit
+            if unit.failure is None and self._several and self._silent(unit, record):
+                self._fail_unit(unit, f"no frames from its link in {record.segment_id}")
+            if unit.failure is not None:
+                move_aside(path, INCOMPLETE_DIR)
+                continue
+            ended.append((channel, record, path))
             if rec.full_rate:
                 unit.segments[record.segment_id] = channel.writer.collected_segment()
             elif record.kind in TRACE_KINDS and record.point >= 0:
@@ -648,6 +681,13 @@ class Engine:
                     record, ImuArrays(), TableArrays(), _trace(channel, record)
                 )
         return ended
+
+    @staticmethod
+    def _silent(unit: _Unit, record: SegmentRecord) -> bool:
+        """Whether the unit sent (nearly) nothing over a recording of a second or more: its link is lost,
+        not merely lossy (frame loss is measured against the frames that came)."""
+        expected = (record.end_ns - record.start_ns) / NS_PER_S * unit.rate_hz
+        return expected >= unit.rate_hz and record.frames + record.lost < SILENT_FRACTION * expected
 
     def _abandon(self, rec: _Recording | None) -> None:
         if rec is None:
@@ -675,7 +715,8 @@ class Engine:
         operator has seen the table's latched fault and cleared its cause (never an e-stop)."""
         try:
             self._set_aside_unfinished_files()
-            for unit in self.units:
+            self._fail_units_that_missed_steps()
+            for unit in self._active:
                 unit.recorder = RecorderProcess()
             await self._prepare(reset_table_fault=reset_table_fault)
             for step in self.plan:
@@ -734,6 +775,18 @@ class Engine:
                         "file": str(moved.relative_to(self.dir.root)),
                     }
                     self.journal.log_event(self.clock.now_ns(), "info", detail)
+
+    def _fail_units_that_missed_steps(self) -> None:
+        """A unit that failed in an earlier run missed steps the campaign has done: it stays out (``fogcal
+        resume DIR --unit SERIAL`` measures them)."""
+        if not self._several:
+            return
+        for unit in self.units:
+            missed = [
+                s.id for s in self.plan if self.journal.is_done(s.id) and not unit.journal.is_done(s.id)
+            ]
+            if missed:
+                self._fail_unit(unit, f"missed {len(missed)} steps from {missed[0]} on in an earlier run")
 
     def _note_done(self, step: Step) -> None:
         if step.pose is not None and step.kind in {"pose", "rate", "static", "noise"}:
@@ -933,18 +986,24 @@ class Engine:
             return None
         return pose_from_up(mean / norm)
 
-    async def _read_poses(self) -> list[str | None]:
-        """The pose each unit's accelerometers say, in the units' order."""
-        for unit in self.units:
+    async def _read_poses(self, step_id: str) -> dict[str, str | None]:
+        """The pose each active unit's accelerometers say, by serial; a unit of several that sent nothing
+        meanwhile has lost its link and fails."""
+        for unit in self._active:
             unit.recent.clear()
         await self._wait(POSE_CHECK_S + 0.5)
-        return [self._detected_pose(unit) for unit in self.units]
+        if self._several:
+            for unit in self._active:
+                if not unit.recent:
+                    self._fail_unit(unit, f"no frames from its link at the pose check of {step_id}")
+        return {unit.serial: self._detected_pose(unit) for unit in self._active}
 
-    def _disagreeing(self, poses: list[str | None], pose: str) -> str:
+    @staticmethod
+    def _disagreeing(poses: dict[str, str | None], pose: str) -> str:
         """``unit SIM-0002 reads -Y``: the units whose pose is not ``pose`` (empty when all agree)."""
         return ", ".join(
-            f"unit {unit.serial} reads {detected or 'no clear pose'}"
-            for unit, detected in zip(self.units, poses, strict=True)
+            f"unit {serial} reads {detected or 'no clear pose'}"
+            for serial, detected in poses.items()
             if detected != pose
         )
 
@@ -992,10 +1051,17 @@ class Engine:
                 )
                 raise OperatorStopped(f"operator stopped the campaign at {step.id}: {response.detail}")
             done = response.response == "done"
-            poses: list[str | None] = await self._read_poses() if done else [None] * len(self.units)
-            accepted = all(detected == step.pose for detected in poses)
+            poses = (
+                await self._read_poses(step.id)
+                if done
+                else dict.fromkeys((u.serial for u in self._active), None)
+            )
+            accepted = all(detected == step.pose for detected in poses.values())
             now = self.clock.now_ns()
-            for channel, detected in zip(rec.channels, poses, strict=True):
+            for channel in rec.channels:
+                if channel.unit.serial not in poses:
+                    continue
+                detected = poses[channel.unit.serial]
                 self._record(
                     rec,
                     channel.writer.write_operator,
@@ -1009,11 +1075,9 @@ class Engine:
             detail: dict[str, Any] = {
                 "prompt_id": prompt_id,
                 "response": response.response,
-                "pose_detected": poses[0],
+                "pose_detected": poses if self._several else poses[self.units[0].serial],
                 "accepted": accepted,
             }
-            if self._several:
-                detail["pose_detected"] = {u.serial: p for u, p in zip(self.units, poses, strict=True)}
             self.journal.log_event(now, "response", detail)
             if accepted:
                 self._pose = step.pose
@@ -1024,7 +1088,7 @@ class Engine:
             elif self._several:
                 reason = f"{self._disagreeing(poses, step.pose)}, not {step.pose}: check the fixture"
             else:
-                says = poses[0] or "no clear pose"
+                says = poses[self.units[0].serial] or "no clear pose"
                 reason = f"the accelerometers say {says}, not {step.pose}: check the fixture"
             self.view.message(f"pose check failed at {step.id}: {reason}")
         raise CampaignStopped(
@@ -1035,9 +1099,13 @@ class Engine:
         rec = self._begin(step, "settle", full_rate=False)
         await self._ensure_table_safe()
         assert step.pose is not None
-        poses = await self._read_poses()
-        if step.flip or any(detected != step.pose for detected in poses):
-            wrong = self._disagreeing(poses, step.pose) if self._several else f"the fixture reads {poses[0]}"
+        poses = await self._read_poses(step.id)
+        if step.flip or any(detected != step.pose for detected in poses.values()):
+            wrong = (
+                self._disagreeing(poses, step.pose)
+                if self._several
+                else f"the fixture reads {poses[self.units[0].serial]}"
+            )
             await self._request_pose(step, rec, reason="" if step.flip else f"{wrong}, expected {step.pose}")
             monitor = SoakMonitor(
                 self._soak_criteria(restabilise=True), self.clock.now_ns(), floor_from_air=False
@@ -1070,9 +1138,11 @@ class Engine:
     # -- measurement segments ------------------------------------------------------------------------
 
     async def _measure(self, step: Step, body: Callable[[Step], Any]) -> None:
-        """Record one segment, re-measuring it while its frame loss exceeds the procedure's limit."""
+        """Record one segment, re-measuring it while its frame loss exceeds the procedure's limit. Of
+        several units, one whose loss stays above it fails in the last attempt and the others go on."""
         limit = self.procedure.max_loss_fraction
-        for _ in range(self.procedure.max_attempts):
+        attempts = self.procedure.max_attempts
+        for attempt in range(attempts):
             rec = self._begin(step, step.kind if step.kind != "noise" else "static", full_rate=True)
             self._start_table_polling()
             try:
@@ -1080,14 +1150,21 @@ class Engine:
             finally:
                 self._stop_table_polling()
             ended = self._end(rec)
-            losses = [self._loss_fraction(record) for record, _ in ended]
-            if max(losses) <= limit:
-                self._mark_done(step.id, ended[0][1].name)
+            lossy = [e for e in ended if self._loss_fraction(e[1]) > limit]
+            if lossy and attempt == attempts - 1 and len(lossy) < len(ended):
+                for channel, record, path in lossy:
+                    move_aside(path, INCOMPLETE_DIR)
+                    channel.unit.segments.pop(record.segment_id, None)
+                    loss = self._loss_fraction(record)
+                    self._fail_unit(channel.unit, f"{step.id}: frame loss {loss:.2%} in {attempts} attempts")
+                lossy = []
+            if not lossy:
+                self._mark_done(step.id, ended[0][2].name)
                 return
             # The units are measured together: one unit's loss measures the step again for all.
-            loss = max(losses)
-            for unit, (record, path) in zip(self.units, ended, strict=True):
-                unit.segments.pop(record.segment_id, None)
+            loss = max(self._loss_fraction(record) for _, record, _ in ended)
+            for channel, record, path in ended:
+                channel.unit.segments.pop(record.segment_id, None)
                 moved = move_aside(path, INCOMPLETE_DIR)
                 detail = {
                     "step": step.id,
@@ -1096,7 +1173,7 @@ class Engine:
                     "file": str(moved),
                 }
                 if self._several:
-                    detail["unit"] = unit.serial
+                    detail["unit"] = channel.unit.serial
                 self.journal.log_event(self.clock.now_ns(), "fault", detail)
             self.view.message(
                 f"{step.id}: frame loss {loss:.2%} above the limit {limit:.2%}; measuring again"
@@ -1177,13 +1254,14 @@ class Engine:
             validation=step.validation,
             options=fit_options(self.procedure),
         )
-        inputs = [self._point_segments(unit, step.point) for unit in self.units]
+        units = self._active
+        inputs = [self._point_segments(unit, step.point) for unit in units]
         if not self._several:
             return [fit(inputs[0])]
         if self._pool is None:
             # Spawned, not forked: the engine's process has an event loop, pipes and threads.
             self._pool = concurrent.futures.ProcessPoolExecutor(
-                max_workers=min(len(self.units), os.cpu_count() or 1),
+                max_workers=min(len(units), os.cpu_count() or 1),
                 mp_context=multiprocessing.get_context("spawn"),
             )
         loop = asyncio.get_running_loop()
@@ -1195,9 +1273,10 @@ class Engine:
         assert step.point is not None
         self._mark_running(step.id)
         self._started(step)
+        units = self._active
         results = await self._fit_points(step)
         path_name = ""
-        for unit, result in zip(self.units, results, strict=True):
+        for unit, result in zip(units, results, strict=True):
             point = result.to_json()
             path = unit.dir.segment(step.id)
             path_name = path.name
@@ -1210,7 +1289,7 @@ class Engine:
             for finding in result.findings:
                 self.view.message(f"{prefix}point {step.point}: {finding}")
         self._mark_done(step.id, path_name)
-        for unit in self.units:
+        for unit in units:
             for seg_id in [s.id for s in self.plan if s.point == step.point and s.kind != "noise"]:
                 unit.segments.pop(seg_id, None)
             for seg_id in [i for i, t in unit.traces.items() if t.record.point == step.point]:
@@ -1219,40 +1298,13 @@ class Engine:
     def _model(self, step: Step) -> None:
         self._mark_running(step.id)
         self._started(step)
-        calibrations = [self.build_calibration(unit) for unit in self.units]
-        for unit, calibration in zip(self.units, calibrations, strict=True):
-            write_atomic(unit.dir.calibration, calibration.dumps())
+        for unit in self._active:
+            write_atomic(unit.dir.calibration, self.build_calibration(unit).dumps())
         if self._several:
-            write_atomic(self.dir.summary, to_strict_json(self._summary(calibrations)).decode() + "\n")
+            start_ns, end_ns = self.journal.campaign_span()
+            failures = {u.serial: u.failure for u in self.units if u.failure is not None}
+            write_summary(self.dir.root, self.station, start_ns, max(end_ns, self.clock.now_ns()), failures)
         self._mark_done(step.id, self.units[0].dir.calibration.name)
-
-    def _summary(self, calibrations: Sequence[Calibration]) -> dict[str, Any]:
-        """``summary.json`` of a several-unit campaign (docs/campaign-directory.md)."""
-        start_ns, end_ns = calibrations[0].campaign.start_ns, calibrations[0].campaign.end_ns
-        lab_hours = (end_ns - start_ns) / NS_PER_S / 3600.0
-        units = []
-        for unit, section, calibration in zip(self.units, self.station.units, calibrations, strict=True):
-            failures = calibration.quality_failures()
-            fitted = [p.lever_arm_m.root for p in calibration.points if p.lever_arm_m is not None]
-            units.append(
-                {
-                    "serial": unit.serial,
-                    "model": section.model,
-                    "directory": unit.dir.root.relative_to(self.dir.root).as_posix(),
-                    "status": "quality failed" if failures else "completed",
-                    "failures": failures,
-                    "lever_arm_guess_m": None if section.lever_arm_m is None else list(section.lever_arm_m),
-                    # Elements the fit could not determine (null) are left out of the mean.
-                    "lever_arm_m": _mean_vector(fitted) if fitted else None,
-                }
-            )
-        return {
-            "format": SUMMARY_FORMAT,
-            "campaign": {"start_ns": start_ns, "end_ns": end_ns},
-            "lab_hours": lab_hours,
-            "lab_hours_per_unit": lab_hours / len(units),
-            "units": units,
-        }
 
     def build_calibration(self, unit: _Unit | None = None) -> Calibration:
         """The calibration of ``unit`` (the first one by default); its ``campaign`` section is the whole
@@ -1296,9 +1348,14 @@ class Engine:
             return EngineResult(True, not failures, failures, path)
         failures = []
         for unit in self.units:
-            failures.extend(
-                f"unit {unit.serial}: {f}" for f in Calibration.load(unit.dir.calibration).quality_failures()
-            )
+            if unit.failure is not None:
+                failures.append(
+                    f"unit {unit.serial} failed: {unit.failure}; "
+                    f"measure what it missed with: fogcal resume {self.dir.root} --unit {unit.serial}"
+                )
+                continue
+            found = Calibration.load(unit.dir.calibration).quality_failures()
+            failures.extend(f"unit {unit.serial}: {f}" for f in found)
         return EngineResult(True, not failures, failures, self.dir.summary)
 
     # -- aborts --------------------------------------------------------------------------------------
@@ -1344,16 +1401,6 @@ def _trace(channel: _Channel, record: SegmentRecord) -> TraceArrays:
         np.array([r[3] for r in rows], dtype=np.float64),
         np.array([r[4] for r in rows], dtype=np.int64),
     ).window(record.start_ns, record.end_ns)
-
-
-def _mean_vector(vectors: Sequence[Sequence[float | None]]) -> list[float | None]:
-    """The element-wise mean of vectors with undetermined (null) elements left out; null where none is."""
-    columns = zip(*vectors, strict=True)
-    means = []
-    for column in columns:
-        known = [v for v in column if v is not None]
-        means.append(sum(known) / len(known) if known else None)
-    return means
 
 
 def look_before_end_s(look_s: float, remaining_s: float, tails_s: Sequence[float]) -> float:

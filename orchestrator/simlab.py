@@ -101,6 +101,7 @@ FAULT_ACTIONS = (
     "chamber_drop_replies",
     "sigint",
     "sigterm",
+    "imu_link_cut",
 )
 _DRIVE_FAULTS = (TableFault.OVERSPEED, TableFault.DRIVE, TableFault.LIMIT)
 
@@ -116,7 +117,9 @@ class ScheduledFault:
     ``chamber_mute`` (the chamber stops answering for good),
     ``table_disconnect`` / ``chamber_disconnect`` (the link is cut for ``value`` seconds),
     ``table_drop_replies`` / ``chamber_drop_replies`` (``value`` = fraction of replies lost for the rest
-    of the run), ``sigint`` / ``sigterm`` (the signal is sent to this process: Ctrl-C or a kill).
+    of the run), ``sigint`` / ``sigterm`` (the signal is sent to this process: Ctrl-C or a kill),
+    ``imu_link_cut`` (``value`` = a unit's index in the station, 0 the first: its serial link is cut for
+    good, nothing more reaches its port).
     """
 
     step_id: str
@@ -135,6 +138,8 @@ class ScheduledFault:
             raise ValueError(f"{self.action} value is the outage in seconds, > 0 (got {self.value:g})")
         if self.action.endswith("_drop_replies") and not 0.0 < self.value <= 1.0:
             raise ValueError(f"{self.action} value is a fraction in (0, 1] (got {self.value:g})")
+        if self.action == "imu_link_cut" and not (self.value >= 0 and self.value == int(self.value)):
+            raise ValueError(f"imu_link_cut value is a unit's index, >= 0 (got {self.value:g})")
         if self.action == "chamber_alarm" and not (self.value >= 1 and self.value == int(self.value)):
             raise ValueError(f"chamber_alarm value is an alarm code >= 1 (got {self.value:g})")
 
@@ -214,6 +219,8 @@ class FaultScheduler:
         elif action.endswith("_disconnect"):
             server = lab.table if action.startswith("table") else lab.chamber
             _plan_of(server, lab.seed).disconnect(now_ns, now_ns + round(value * NS_PER_S))
+        elif action == "imu_link_cut":
+            lab.imus[int(value)].cut()
         elif action.endswith("_drop_replies"):
             server = lab.table if action.startswith("table") else lab.chamber
             _plan_of(server, lab.seed).drop_replies(value, start_ns=now_ns)

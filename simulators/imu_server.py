@@ -144,6 +144,11 @@ class SerialImuServer:
         self.slave_path = os.ttyname(self._slave_fd)
         self._lock = asyncio.Lock()
         self._closed = False
+        self._cut = False
+
+    def cut(self) -> None:
+        """The serial link is cut (a cable pulled): from now on nothing reaches the port, for good."""
+        self._cut = True
 
     def close(self) -> None:
         if not self._closed:
@@ -165,6 +170,8 @@ class SerialImuServer:
         Writing waits for the reader (the pty holds only a few kB), so the reader must run meanwhile.
         """
         async with self._lock:
+            if self._cut:
+                return self.counters.bytes_sent
             data = self._generate(t_ns)
             if data:
                 await self._write_all(data)
@@ -182,7 +189,7 @@ class SerialImuServer:
         while True:
             world_ns = self.world.start_ns + round((clock.now_ns() - origin_ns) * speed)
             async with self._lock:
-                data = self._generate(world_ns)
+                data = b"" if self._cut else self._generate(world_ns)
                 if data:
                     self._write_or_discard(data)
             await clock.sleep(tick_s)
