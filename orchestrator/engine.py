@@ -309,7 +309,6 @@ class Engine:
         self.devices = devices
         self.clock = devices.clock
         self.dir = CampaignDir(campaign_dir)
-        self.data_dir = self.dir.data
         self.journal = journal
         self.view = view
         self.procedure_sha256 = procedure_sha256
