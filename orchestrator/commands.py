@@ -296,6 +296,8 @@ def build_device(
 ) -> tuple[Any, list[LinkCounters]]:
     """The device of the station's ``kind`` section (``unit``: the IMU of ``imus[unit]``), from the
     factory its ``driver`` (the operator's ``kind``) names, and the counters of the links it opened."""
+    if kind == "imu" and unit is None and station.imus is not None:
+        unit = 0  # the first of the station's units: its problems are reported at imus[0]
     section: Any = getattr(station, kind) if unit is None else station.units[unit]
     where: tuple[str | int, ...] = (kind,) if unit is None else ("imus", unit)
     name = section.kind if kind == "operator" else section.driver
