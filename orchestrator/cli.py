@@ -157,17 +157,25 @@ def _cmd_dry_run(args: argparse.Namespace) -> int:
         table_profile=args.table_profile or DEFAULT_TABLE_PROFILE,
         imu_layout=args.imu_layout or SIMULATED_LAYOUT,
         web=args.web_listener,
+        imus=args.imus,
     )
     return _campaign_ended(outcome)
 
 
 def _cmd_resume(args: argparse.Namespace) -> int:
     """A dry-run restarts its simulated lab, a lab run reconnects to the station."""
-    from orchestrator.commands import open_campaign_for_resume, resume_lab_run
+    from orchestrator.commands import (
+        open_campaign_for_resume,
+        refresh_summary,
+        resume_lab_run,
+        unit_campaign_for_resume,
+    )
 
-    opened = open_campaign_for_resume(args.dir, remeasure=args.remeasure)
+    # With --unit the unit's own campaign directory is resumed, as a campaign of one unit.
+    directory = args.dir if args.unit is None else unit_campaign_for_resume(args.dir, args.unit)
+    opened = open_campaign_for_resume(directory, remeasure=args.remeasure)
     if opened is None:
-        return say_outcome(Outcome.nothing_to_do(args.dir))
+        return say_outcome(Outcome.nothing_to_do(directory))
     campaign, journal = opened
     with journal:
         if journal.meta()["dry_run"]:
@@ -177,7 +185,13 @@ def _cmd_resume(args: argparse.Namespace) -> int:
             outcome = resume_dry_run(campaign, journal, web=args.web_listener)
         else:
             outcome = resume_lab_run(campaign, journal, web=args.web_listener)
-    return _campaign_ended(outcome)
+    code = _campaign_ended(outcome)
+    if args.unit is not None and outcome.ran_to_the_end:
+        from orchestrator.report import write_report
+
+        print(f"fogcal: summary: {refresh_summary(args.dir)}")
+        print(f"fogcal: report: {write_report(args.dir)}")
+    return code
 
 
 def _cmd_serve(args: argparse.Namespace) -> int:
@@ -352,10 +366,22 @@ def build_parser() -> argparse.ArgumentParser:
     _add_table_profile_option(p)
     _add_imu_layout_option(p)
     _add_web_option(p)
+    p.add_argument(
+        "--imus",
+        type=int,
+        metavar="N",
+        help="simulate N units (1 to 8) on the fixture, each at its own place with its own truth "
+        "(default: the truth's units, or one)",
+    )
 
     p = add("resume", _cmd_resume, "Resume an interrupted campaign where it stopped.")
     p.add_argument("dir", type=_existing_dir, help="campaign directory")
     p.add_argument("--remeasure", type=int, metavar="POINT", help="measure completed point POINT again")
+    p.add_argument(
+        "--unit",
+        metavar="SERIAL",
+        help="of a campaign of several units: measure what unit SERIAL missed when it failed",
+    )
     _add_web_option(p)
 
     p = add("serve", _cmd_serve, "Serve a read-only web console of a campaign directory, running or done.")
