@@ -14,7 +14,7 @@ from drivers.clock import RealClock
 from drivers.station import load_station
 from orchestrator.commands import build_devices, load_procedure_text, read_text, resolve_procedure_path
 from procedures.measure.limits import check_against_station
-from procedures.measure.plan import angle_budgets, build_plan, estimated_duration_s
+from procedures.measure.plan import angle_budgets, build_plan, estimated_duration_s, lab_time_breakdown_s
 
 
 def check_files(procedure: str, station_path: Path | None) -> list[str]:
@@ -42,4 +42,9 @@ def check_files(procedure: str, station_path: Path | None) -> list[str]:
         lines.append(f"  {pose}: largest |unwrapped table angle| {budget.max_abs_angle_deg:.0f}°")
     hours = estimated_duration_s(plan) / 3600
     lines.append(f"expected lab time: {hours:.1f} h (soaks wait on their criteria, not on this estimate)")
+    parts = ", ".join(f"{name} {s / 3600:.1f} h" for name, s in lab_time_breakdown_s(proc, plan).items())
+    lines.append(f"  {parts}")
+    # Every unit of a campaign shares its chamber time: the lab hours per unit divide by their count.
+    units = 1
+    lines.append(f"lab hours per unit: {hours / units:.1f} h ({units} unit)")
     return lines

@@ -42,7 +42,14 @@ from orchestrator.journal import Journal, JournalError
 from orchestrator.mcapio import read_campaign_segments
 from orchestrator.recorder import RecorderError, SegmentSink, SegmentWriter
 from orchestrator.recorder_process import RecorderProcess
-from orchestrator.soak import SoakCriteria, SoakMonitor, SoakState, slope_is_resolvable
+from orchestrator.soak import (
+    SoakCriteria,
+    SoakMonitor,
+    SoakState,
+    SoakStatus,
+    adaptive_criteria,
+    slope_is_resolvable,
+)
 from orchestrator.view import View
 from procedures.estimate.earth import pose_from_up
 from procedures.estimate.fit import fit_point
@@ -689,9 +696,20 @@ class Engine:
             self.view.status(f"IMU warm-up: {remaining / 60:.1f} min left")
         self._complete(rec)
 
-    def _soak_criteria(self, *, restabilise: bool) -> SoakCriteria:
+    def _soak_criteria(self, *, restabilise: bool, point: int | None = None) -> SoakCriteria:
         p = self.procedure
         resolution_c = self.devices.imu.temperature_resolution_c
+        section = p.restabilise if restabilise else p.soak
+        adaptive = None
+        if section.mode == "adaptive":
+            fitted = [r for i, r in self.journal.points() if point is None or i < point]
+            adaptive = adaptive_criteria(
+                fitted,
+                floor_s=section.adaptive_min_min * 60,
+                bias_fraction=section.bias_fraction,
+                fixed_slope_c_per_min=section.slope_c_per_min,
+                prior_dph_per_cpm=fit_options(p).thermal_rate.prior_dph_per_cpm,
+            )
         if restabilise:
             r = p.restabilise
             window_s = r.window_min * 60
@@ -702,6 +720,7 @@ class Engine:
                 r.min_min * 60,
                 r.timeout_h * 3600,
                 use_slope=slope_is_resolvable(resolution_c, r.slope_c_per_min, window_s),
+                adaptive=adaptive,
             )
         s = p.soak
         window_s = s.window_min * 60
@@ -712,7 +731,36 @@ class Engine:
             s.min_after_setpoint_min * 60,
             s.timeout_h * 3600,
             use_slope=slope_is_resolvable(resolution_c, s.slope_c_per_min, window_s),
+            adaptive=adaptive,
         )
+
+    def _new_monitor(self, *, restabilise: bool, point: int | None) -> SoakMonitor:
+        monitor = SoakMonitor(
+            self._soak_criteria(restabilise=restabilise, point=point),
+            self.clock.now_ns(),
+            floor_from_air=not restabilise,
+        )
+        monitor.set_resolution(self.devices.imu.temperature_resolution_c)
+        return monitor
+
+    def _log_decision(self, monitor: SoakMonitor, status: SoakStatus, detail: dict[str, Any]) -> None:
+        """An adaptive wait's decision, with its predicted values, for resume and the report."""
+        adaptive = monitor.criteria.adaptive
+        if adaptive is None:
+            return
+        decision = status.decision
+        detail = {
+            **detail,
+            "phase": "decision",
+            "elapsed_s": status.elapsed_s,
+            "mode": "fixed (fallback)" if decision is None or decision.fallback else "adaptive",
+            **(
+                {"fallback": "temperature readout too coarse to fit"}
+                if decision is None
+                else decision.to_json(adaptive)
+            ),
+        }
+        self.journal.log_event(self.clock.now_ns(), "soak", detail)
 
     async def _soak(self, step: Step, *, resumed: bool) -> None:
         assert step.setpoint_c is not None and step.point is not None
@@ -724,9 +772,7 @@ class Engine:
         target_c = float(soak_step.setpoint_c or 0.0)
         chamber = self.devices.chamber
         await self._ensure_table_safe()
-        monitor = SoakMonitor(
-            self._soak_criteria(restabilise=False), self.clock.now_ns(), floor_from_air=True
-        )
+        monitor = self._new_monitor(restabilise=False, point=step.point)
         resoak_id = f"{soak_step.id}/resoak-{self.clock.now_ns()}" if resumed else None
         rec = self._begin(soak_step, "soak", full_rate=False, soak=monitor, segment_id=resoak_id)
         await chamber.set_mode("auto")
@@ -743,20 +789,19 @@ class Engine:
             await chamber.set_setpoint(current_c)
             self.view.status(f"ramping chamber to {target_c:g} °C: set point {current_c:.2f} °C")
             await self._wait(self.procedure.ramp_step_s)
-        monitor = SoakMonitor(
-            self._soak_criteria(restabilise=False), self.clock.now_ns(), floor_from_air=True
-        )
+        monitor = self._new_monitor(restabilise=False, point=step.point)
         rec.soak = monitor
         self.journal.log_event(
             self.clock.now_ns(), "soak", {"point": step.point, "setpoint_c": target_c, "phase": "start"}
         )
-        await self._wait_stable(monitor, f"soak at {target_c:g} °C")
+        status = await self._wait_stable(monitor, f"soak at {target_c:g} °C")
+        self._log_decision(monitor, status, {"point": step.point, "what": "soak", "setpoint_c": target_c})
         self.journal.log_event(
             self.clock.now_ns(), "soak", {"point": step.point, "setpoint_c": target_c, "phase": "stable"}
         )
         self._complete(rec)
 
-    async def _wait_stable(self, monitor: SoakMonitor, what: str) -> None:
+    async def _wait_stable(self, monitor: SoakMonitor, what: str) -> SoakStatus:
         # At each chamber poll in a lab; at each look where looks are rarer (EngineTiming.check_s).
         poll_s = max(min(self.station.chamber.poll_period_s, 10.0), self._check_s)
         while True:
@@ -764,7 +809,7 @@ class Engine:
             status = monitor.status()
             self.view.soak(what, status)
             if status.state is SoakState.STABLE:
-                return
+                return status
             if status.state is SoakState.TIMED_OUT:
                 self.journal.log_event(
                     self.clock.now_ns(), "pause", {"reason": f"{what} timed out", "status": status.describe()}
@@ -892,11 +937,12 @@ class Engine:
             await self._request_pose(
                 step, rec, reason="" if step.flip else f"the fixture reads {detected}, expected {step.pose}"
             )
-            monitor = SoakMonitor(
-                self._soak_criteria(restabilise=True), self.clock.now_ns(), floor_from_air=False
-            )
+            monitor = self._new_monitor(restabilise=True, point=step.point)
             rec.soak = monitor
-            await self._wait_stable(monitor, f"re-stabilisation after the flip to {step.pose}")
+            status = await self._wait_stable(monitor, f"re-stabilisation after the flip to {step.pose}")
+            self._log_decision(
+                monitor, status, {"point": step.point, "what": "restabilise", "pose": step.pose}
+            )
         else:
             self._pose = detected
             self._pose_verified = True

@@ -196,7 +196,7 @@ def build_plan(procedure: Procedure) -> list[Step]:
                 at_point,
                 id=f"p{point.index}/soak",
                 settle_s=soak.min_after_setpoint_min * 60.0,
-                expected_duration_s=ramp_s + max(soak.min_after_setpoint_min, soak.window_min) * 60.0,
+                expected_duration_s=ramp_s + _soak_floor_min(procedure) * 60.0,
                 timeout_s=soak.timeout_h * 3600.0,
             )
         )
@@ -242,8 +242,7 @@ def _pose_steps(procedure: Procedure, in_pose: Step, *, flip: bool) -> list[Step
             kind="pose",
             flip=True,
             settle_s=restabilise.min_min * 60.0,
-            expected_duration_s=OPERATOR_FLIP_ESTIMATE_S
-            + max(restabilise.min_min, restabilise.window_min) * 60.0,
+            expected_duration_s=OPERATOR_FLIP_ESTIMATE_S + _restabilise_floor_min(procedure) * 60.0,
             timeout_s=restabilise.timeout_h * 3600.0,
         )
     else:
@@ -289,6 +288,46 @@ def _pose_steps(procedure: Procedure, in_pose: Step, *, flip: bool) -> list[Step
     return steps
 
 
+def _soak_floor_min(procedure: Procedure) -> float:
+    """The least a soak waits once the air is at its set point: the fixed floor (or one full slope
+    window), or the adaptive floor (the fit then decides)."""
+    soak = procedure.soak
+    if soak.mode == "adaptive":
+        return soak.adaptive_min_min
+    return max(soak.min_after_setpoint_min, soak.window_min)
+
+
+def _restabilise_floor_min(procedure: Procedure) -> float:
+    r = procedure.restabilise
+    if r.mode == "adaptive":
+        return r.adaptive_min_min
+    return max(r.min_min, r.window_min)
+
+
 def estimated_duration_s(plan: list[Step]) -> float:
     """Expected lab time of ``plan`` (or of what remains of it)."""
     return sum(step.expected_duration_s for step in plan)
+
+
+LAB_TIME_PARTS = ("ramps", "soaks", "flips", "measurement")
+
+
+def lab_time_breakdown_s(procedure: Procedure, plan: list[Step]) -> dict[str, float]:
+    """``estimated_duration_s`` split into ``LAB_TIME_PARTS``: the chamber's ramps, the waits after them
+    (warm-up and soaks), the flips (operator and re-stabilisation) and everything measured or moved."""
+    parts = dict.fromkeys(LAB_TIME_PARTS, 0.0)
+    previous_c = AMBIENT_C
+    for step in plan:
+        if step.kind == "soak":
+            assert step.setpoint_c is not None
+            ramp_s = abs(step.setpoint_c - previous_c) / procedure.ramp_c_per_min * 60.0
+            previous_c = step.setpoint_c
+            parts["ramps"] += ramp_s
+            parts["soaks"] += step.expected_duration_s - ramp_s
+        elif step.kind == "warmup":
+            parts["soaks"] += step.expected_duration_s
+        elif step.kind == "pose" and step.flip:
+            parts["flips"] += step.expected_duration_s
+        else:
+            parts["measurement"] += step.expected_duration_s
+    return parts

@@ -31,7 +31,7 @@ Pose = Literal["+X", "+Y", "+Z", "-X", "-Y", "-Z"]
 
 TemperatureMethod = Literal["pli", "poly1", "poly2", "poly3", "auto"]
 
-BUILTIN_PROCEDURES = ("full_temperature_tripartite", "six_position", "quick")
+BUILTIN_PROCEDURES = ("full_temperature_tripartite", "six_position", "quick", "production")
 # The built-in procedures stay at procedures/<name>.yaml, where users and scripts find them.
 _PROCEDURE_DIR = Path(__file__).resolve().parents[1]
 
@@ -51,22 +51,35 @@ def _require_distinct(values: Sequence[float], what: str) -> None:
             raise FieldValueError((i,), f"{what} must be distinct ({value:g} is listed twice)")
 
 
-class Soak(StrictModel):
-    """A temperature point is soaked when all hold: air near set point, IMU slope small, time floor."""
+SoakMode = Literal["fixed", "adaptive"]
 
+
+class Soak(StrictModel):
+    """A temperature point is soaked when all hold: air near set point, IMU slope small, time floor.
+
+    ``adaptive``: the IMU temperature's predicted approach instead of the slope and the floor
+    (``orchestrator/soak.py``, docs/procedure.md), after at least ``adaptive_min_min``.
+    """
+
+    mode: SoakMode = "fixed"
     air_tolerance_c: PositiveFloat = 0.5
     slope_c_per_min: PositiveFloat = 0.02
     window_min: PositiveFloat = 10.0
     min_after_setpoint_min: NonNegativeFloat = 60.0
+    adaptive_min_min: NonNegativeFloat = 5.0
+    bias_fraction: Annotated[float, Field(gt=0, le=1)] = 0.5
     timeout_h: PositiveFloat = 4.0
 
 
 class Restabilise(StrictModel):
     """After a flip (the chamber was opened): the slope criterion again, for at least ``min_min``."""
 
+    mode: SoakMode = "fixed"
     slope_c_per_min: PositiveFloat = 0.02
     window_min: PositiveFloat = 10.0
     min_min: NonNegativeFloat = 15.0
+    adaptive_min_min: NonNegativeFloat = 2.0
+    bias_fraction: Annotated[float, Field(gt=0, le=1)] = 0.5
     timeout_h: PositiveFloat = 2.0
 
 
