@@ -12,6 +12,8 @@ def test_check_shows_the_plan_of_a_builtin_procedure(capsys: pytest.CaptureFixtu
     out = capsys.readouterr().out
     assert "3 points (10 °C, 20 °C, 30 °C)" in out
     assert "expected lab time" in out
+    assert "ramps 0.5 h, soaks 0.5 h, flips 0.7 h, measurement 0.7 h" in out
+    assert "lab hours per unit: 2.4 h (1 unit)" in out
 
 
 def test_check_refuses_a_rate_above_the_station_limit(

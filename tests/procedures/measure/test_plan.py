@@ -14,11 +14,18 @@ from procedures.measure.plan import (
     azimuth_label,
     build_plan,
     estimated_duration_s,
+    lab_time_breakdown_s,
     max_total_angle_deg,
     number_label,
     point_setpoints,
 )
-from procedures.measure.schema import Procedure, builtin_procedure_path, load_procedure, procedure_from_data
+from procedures.measure.schema import (
+    BUILTIN_PROCEDURES,
+    Procedure,
+    builtin_procedure_path,
+    load_procedure,
+    procedure_from_data,
+)
 
 
 def _procedure(**fields: Any) -> Procedure:
@@ -195,8 +202,27 @@ def test_estimated_duration_adds_the_expected_step_times() -> None:
     assert estimated_duration_s([Step("model", "model")]) == 0
 
 
+def test_lab_time_parts_add_up_and_adaptive_waits_use_their_own_floors() -> None:
+    fixed = _procedure(temperatures_c=[10, 30])
+    adaptive = _procedure(
+        temperatures_c=[10, 30],
+        soak={"mode": "adaptive", "adaptive_min_min": 5},
+        restabilise={"mode": "adaptive", "adaptive_min_min": 2},
+    )
+    parts = {}
+    for name, procedure in (("fixed", fixed), ("adaptive", adaptive)):
+        plan = build_plan(procedure)
+        parts[name] = lab_time_breakdown_s(procedure, plan)
+        assert sum(parts[name].values()) == pytest.approx(estimated_duration_s(plan))
+    assert parts["fixed"]["ramps"] == parts["adaptive"]["ramps"] == pytest.approx((10 + 20) * 60.0)
+    assert parts["fixed"]["measurement"] == parts["adaptive"]["measurement"]
+    assert parts["fixed"]["soaks"] - parts["adaptive"]["soaks"] == pytest.approx(2 * (60 - 5) * 60.0)
+    flips = sum(1 for step in build_plan(fixed) if step.kind == "pose" and step.flip)
+    assert parts["fixed"]["flips"] - parts["adaptive"]["flips"] == pytest.approx(flips * (15 - 2) * 60.0)
+
+
 def test_builtin_plans_are_well_formed() -> None:
-    for name in ("full_temperature_tripartite", "six_position", "quick"):
+    for name in BUILTIN_PROCEDURES:
         plan = build_plan(load_procedure(builtin_procedure_path(name)))
         ids = [step.id for step in plan]
         assert len(ids) == len(set(ids)), name

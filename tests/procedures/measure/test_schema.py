@@ -495,3 +495,28 @@ def test_random_yaml_documents_raise_only_config_errors(data: object) -> None:
         return
     assert isinstance(procedure, Procedure)
     build_plan(procedure)
+
+
+def test_a_procedure_that_only_adds_adaptive_mode_is_valid(tmp_path: Path) -> None:
+    path = tmp_path / "adaptive.yaml"
+    path.write_text("name: adaptive\nsoak:\n  mode: adaptive\nrestabilise:\n  mode: adaptive\n")
+    procedure = load_procedure(path)
+    assert (procedure.soak.mode, procedure.restabilise.mode) == ("adaptive", "adaptive")
+    assert procedure.soak.adaptive_min_min < procedure.soak.min_after_setpoint_min
+    assert procedure.restabilise.adaptive_min_min < procedure.restabilise.min_min
+    path.write_text("name: adaptive\nsoak:\n  mode: sometimes\n")
+    with pytest.raises(ConfigError, match=r"adaptive\.yaml:3: soak\.mode:"):
+        load_procedure(path)
+
+
+def test_production_is_the_seed_method_with_adaptive_waits() -> None:
+    production = load_procedure(builtin_procedure_path("production"))
+    seed = load_procedure(builtin_procedure_path("full_temperature_tripartite"))
+    assert (production.soak.mode, production.restabilise.mode) == ("adaptive", "adaptive")
+    assert seed.soak.mode == seed.restabilise.mode == "fixed"
+    same = {"soak", "restabilise", "name", "description"}
+    assert production.model_dump(exclude=same) == seed.model_dump(exclude=same)
+    assert production.soak.model_dump(exclude={"mode"}) == seed.soak.model_dump(exclude={"mode"})
+    assert production.restabilise.model_dump(exclude={"mode"}) == seed.restabilise.model_dump(
+        exclude={"mode"}
+    )
