@@ -18,7 +18,7 @@ from pydantic import BaseModel
 
 from drivers.config import ConfigError, validate_data
 from orchestrator.campaign_dir import CampaignDir
-from orchestrator.journal import Event, Journal, JournalError
+from orchestrator.journal import Event, Journal, JournalError, StepRow
 from orchestrator.mcapio import McapReadError, read_channel, read_channels, segment_files
 from orchestrator.report.format import NS_PER_S, is_number
 from procedures.estimate.noise import NoiseResult, analyse_noise
@@ -67,6 +67,7 @@ class ReportData:
     journal_span: tuple[int, int] | None = None
     steps_total: int = 0
     steps_done: int = 0
+    steps: list[StepRow] = field(default_factory=list)
     truth: dict[str, Any] | None = None
     truth_points: dict[int, dict[str, Any]] = field(default_factory=dict)
     segments: list[dict[str, Any]] = field(default_factory=list)
@@ -152,6 +153,7 @@ def _load_journal(data: ReportData) -> None:
         data.journal_points = [point for _index, point in journal.points()]
         data.journal_span = journal.campaign_span()
         steps = journal.steps()
+        data.steps = steps
         data.steps_total = len(steps)
         data.steps_done = sum(1 for step in steps if step.state == "done")
 

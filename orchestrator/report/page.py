@@ -18,6 +18,7 @@ from orchestrator.report.format import (
     iso_time,
     significant,
 )
+from orchestrator.report.labtime import lab_time_rows, soak_decision_rows
 from orchestrator.report.load import ReportData, load_campaign
 from orchestrator.report.plots import Plot, allan_plot, draw_model_plots, timeline_plot
 from orchestrator.report.tables import (
@@ -224,6 +225,12 @@ def build_context(data: ReportData) -> dict[str, Any]:
         "timeline": timeline,
         "stops": stops,
         "events": events,
+        "lab_time": lab_time_rows(
+            data.steps,
+            data.events,
+            (start_ns, end_ns) if isinstance(start_ns, int) and isinstance(end_ns, int) else None,
+        ),
+        "soak_decisions": soak_decision_rows(data.events),
         "noise_plot": noise_plot,
         "noise_record": data.noise_record,
         "noise_rows": noise_rows(calibration_noise, data.noise_result, data.truth if data.dry_run else None)
