@@ -62,7 +62,8 @@ class AdaptiveCriteria:
     """What an adaptive wait allows (docs/procedure.md, "Adaptive soak").
 
     ``bias_allowed_dph``: the gyro bias error the wait may leave, from each of the rate and the change
-    still to come; ``thermal_rate_dph_per_cpm``: |c| to convert a rate into bias;
+    still to come; ``thermal_rate_dph_per_cpm``: the σ of the thermal-rate correction, which turns a
+    rate into the bias error the fitter cannot correct;
     ``bias_slope_dph_per_c``: |∂bias/∂T| to convert a change, or None while no two points say it, when
     the change allowed is what the fixed slope leaves (slope × τ).
     """
@@ -493,7 +494,9 @@ def adaptive_criteria(
 
     - Bias allowed: ``bias_fraction`` of the last fitted point's smallest gyro bias σ; before any point
       is fitted, the bound the fixed criterion allows (its slope × the thermal-rate prior).
-    - |c|: the last point's largest |applied thermal-rate coefficient| + its σ; before, the prior.
+    - c: the fitter corrects each window by −c·Ṫ (docs/fitter.md, "Thermal rate"), so what a rate
+      leaves in the bias is σ_c·Ṫ: the last point's largest σ of its applied coefficient; before any
+      point, the prior range (what σ_c is where the data do not resolve c).
     - |∂bias/∂T|: the largest axis's bias difference over the IMU temperature difference of the last two
       points; before two, None.
     """
@@ -508,16 +511,9 @@ def adaptive_criteria(
     thermal = last.get("thermal_rate") if last is not None else None
     coefficient = prior_dph_per_cpm
     if thermal is not None:
-        applied = _finite(
-            [
-                abs(c) + s if c is not None and s is not None else None
-                for c, s in zip(
-                    thermal["applied_dph_per_cpm"], thermal["applied_sigma_dph_per_cpm"], strict=True
-                )
-            ]
-        )
-        if applied:
-            coefficient = max(applied)
+        applied_sigmas = _finite(thermal["applied_sigma_dph_per_cpm"])
+        if applied_sigmas:
+            coefficient = max(applied_sigmas)
     slope: float | None = None
     if len(fitted_points) >= 2:
         a, b = fitted_points[-2], fitted_points[-1]

@@ -194,6 +194,6 @@ def test_criteria_from_fitted_points() -> None:
     assert before.thermal_rate_dph_per_cpm == 2.0 and before.bias_slope_dph_per_c is None
     after_one = adaptive_criteria([point], **kwargs)
     assert after_one.bias_allowed_dph == pytest.approx(0.05)
-    assert after_one.thermal_rate_dph_per_cpm == pytest.approx(1.4)
+    assert after_one.thermal_rate_dph_per_cpm == pytest.approx(0.5)
     after_two = adaptive_criteria([point, later], **kwargs)
     assert after_two.bias_slope_dph_per_c == pytest.approx(0.1)
