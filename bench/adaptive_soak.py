@@ -3,8 +3,9 @@
 Each of ``--seeds`` (default 10) seeded truths is the default truth with a thermal-rate coefficient per
 axis drawn uniformly in ±2 °/h per °C/min; the bench writes it to ``OUT/truth-N.yaml``. Each truth is
 dry-run twice with the same seed: the default procedure (``full_temperature_tripartite``, fixed soaks)
-and the same procedure with ``mode: adaptive`` in ``soak`` and ``restabilise`` (the built-in
-``production``). ``--quick`` uses the ``quick`` procedure and its adaptive copy, on 3 seeds.
+and the same procedure with ``mode: adaptive`` in ``soak`` and ``restabilise`` and nothing else (the
+built-in ``production`` also drops the separate warm-up). ``--quick`` uses the ``quick`` procedure and
+its adaptive copy, on 3 seeds.
 
 Printed, seed by seed: both campaigns' lab hours (``campaign.end_ns − start_ns`` of calibration.json) and
 their ratio; over all seeds, per coefficient family and mode, the rms and the largest |z| of

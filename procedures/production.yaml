@@ -1,11 +1,13 @@
 # The seed method (full_temperature_tripartite) with adaptive soaks and re-stabilisations: each wait
 # ends when the IMU temperature's fitted approach predicts less bias error than the point's accuracy
-# needs (docs/procedure.md, "Adaptive soak"), not after the fixed floors. Every other value is the seed's.
+# needs (docs/procedure.md, "Adaptive soak"), not after the fixed floors. No separate IMU warm-up: the
+# first point's ramp and soak (over 1.5 h) keep the IMU powered longer than the seed's 30 min warm-up
+# before anything is measured. Every other value is the seed's.
 name: production
 description: >-
   The seed method (five temperature points, three rate poses with ABBA ± rates and static holds,
   one static position) with adaptive soaks and re-stabilisations.
-imu_warmup_min: 30
+imu_warmup_min: 0
 temperatures_c: [-10, 5, 20, 30, 40]
 ramp_c_per_min: 1.0
 ramp_step_s: 60

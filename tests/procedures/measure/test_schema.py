@@ -509,12 +509,13 @@ def test_a_procedure_that_only_adds_adaptive_mode_is_valid(tmp_path: Path) -> No
         load_procedure(path)
 
 
-def test_production_is_the_seed_method_with_adaptive_waits() -> None:
+def test_production_is_the_seed_method_with_adaptive_waits_and_no_separate_warmup() -> None:
     production = load_procedure(builtin_procedure_path("production"))
     seed = load_procedure(builtin_procedure_path("full_temperature_tripartite"))
     assert (production.soak.mode, production.restabilise.mode) == ("adaptive", "adaptive")
     assert seed.soak.mode == seed.restabilise.mode == "fixed"
-    same = {"soak", "restabilise", "name", "description"}
+    assert (production.imu_warmup_min, seed.imu_warmup_min) == (0, 30)
+    same = {"soak", "restabilise", "name", "description", "imu_warmup_min"}
     assert production.model_dump(exclude=same) == seed.model_dump(exclude=same)
     assert production.soak.model_dump(exclude={"mode"}) == seed.soak.model_dump(exclude={"mode"})
     assert production.restabilise.model_dump(exclude={"mode"}) == seed.restabilise.model_dump(
