@@ -72,9 +72,14 @@ def dry_run(procedure: str | Path, truth: Path, seed: int, out: Path) -> Path:
         command = [sys.executable, "-m", "orchestrator.cli", "dry-run", "--procedure", str(procedure)]
         command += ["--truth", str(truth), "--seed", str(seed), "--out", str(out)]
         done = subprocess.run(command, capture_output=True, text=True, check=False)
-        if done.returncode != 0:
+        # Exit 4 is a campaign that completed with a failed quality check: counted, not fatal.
+        if done.returncode not in (0, 4) or not (out / "calibration.json").is_file():
             raise RuntimeError(f"{out}: dry-run exit {done.returncode}: {done.stderr[-500:]}")
     return out
+
+
+def passed(directory: Path) -> bool:
+    return not Calibration.load(CampaignDir(directory).calibration).quality_failures()
 
 
 def lab_hours(directory: Path) -> float:
@@ -130,6 +135,13 @@ def run(
                 z_by[(mode, match.group(1))].append(z)
             for family, values in residuals(directory, truth, validation_c).items():
                 residual_by[(mode, family)].append(values)
+    for mode in MODES:
+        passing = sum(passed(base / f"{mode}-{seed}") for seed in range(1, count + 1))
+        results.append(
+            Result.against(
+                f"{mode}: campaigns with every quality check passed", passing, f"of {count}", f">= {count}"
+            )
+        )
     for mode, family in sorted(z_by):
         zs = np.asarray(z_by[(mode, family)])
         rms = float(math.sqrt(np.mean(zs**2)))

@@ -709,6 +709,7 @@ class Engine:
                 bias_fraction=section.bias_fraction,
                 fixed_slope_c_per_min=section.slope_c_per_min,
                 prior_dph_per_cpm=fit_options(p).thermal_rate.prior_dph_per_cpm,
+                temperature_span_limit_c=fit_options(p).temperature_span_limit_c,
             )
         if restabilise:
             r = p.restabilise

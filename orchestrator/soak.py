@@ -45,6 +45,9 @@ MIN_FIT_BINS = 12
 POOR_FIT_RATIO = 3.0
 # One-sided bounds on the predictions: the value plus this many of its σ.
 PREDICTION_K_SIGMA = 2.0
+# The change still to come an adaptive wait may leave, as a fraction of the point's temperature-span
+# limit (the rest is for the door openings' bumps).
+SPAN_FRACTION = 0.5
 # The adaptive fit is redone after this much new data.
 REFIT_S = 30.0
 
@@ -65,7 +68,8 @@ class AdaptiveCriteria:
     still to come; ``thermal_rate_dph_per_cpm``: the σ of the thermal-rate correction, which turns a
     rate into the bias error the fitter cannot correct;
     ``bias_slope_dph_per_c``: |∂bias/∂T| to convert a change, or None while no two points say it, when
-    the change allowed is what the fixed slope leaves (slope × τ).
+    the change allowed is what the fixed slope leaves (slope × τ); ``change_limit_c``: a change still
+    to come above this is never allowed (it would fail the point's ``temperature_span_c`` check).
     """
 
     floor_s: float
@@ -73,6 +77,7 @@ class AdaptiveCriteria:
     thermal_rate_dph_per_cpm: float
     bias_slope_dph_per_c: float | None
     reference: str
+    change_limit_c: float = math.inf
 
 
 @dataclass(frozen=True)
@@ -331,7 +336,8 @@ def decide(
         )
         from_change = criteria.bias_slope_dph_per_c * fit.remaining_bound_c
         change_ok = from_change <= allowed
-    settled = from_rate <= allowed and change_ok
+    change_allowed = min(change_allowed, criteria.change_limit_c)
+    settled = from_rate <= allowed and change_ok and fit.remaining_bound_c <= criteria.change_limit_c
     return AdaptiveDecision(fit, from_rate, from_change, allowed, change_allowed, settled, None)
 
 
@@ -488,6 +494,7 @@ def adaptive_criteria(
     bias_fraction: float,
     fixed_slope_c_per_min: float,
     prior_dph_per_cpm: float,
+    temperature_span_limit_c: float = math.inf,
 ) -> AdaptiveCriteria:
     """What an adaptive wait allows, from the points fitted so far (``calibration.json`` point objects,
     in measurement order; docs/procedure.md, "Adaptive soak").
@@ -499,6 +506,9 @@ def adaptive_criteria(
       point, the prior range (what σ_c is where the data do not resolve c).
     - |∂bias/∂T|: the largest axis's bias difference over the IMU temperature difference of the last two
       points; before two, None.
+    - The change still to come never above ``SPAN_FRACTION`` of the fitter's ``temperature_span_c``
+      limit: the windows measured after the wait spread over that change, and a door opening's bump
+      adds to it.
     """
     last = fitted_points[-1] if fitted_points else None
     sigmas = _finite(last["sigma"]["gyro"]["bias_dph"]) if last is not None else []
@@ -527,4 +537,6 @@ def adaptive_criteria(
             )
             if diffs:
                 slope = max(diffs) / dt_c
-    return AdaptiveCriteria(floor_s, allowed, coefficient, slope, reference)
+    return AdaptiveCriteria(
+        floor_s, allowed, coefficient, slope, reference, SPAN_FRACTION * temperature_span_limit_c
+    )

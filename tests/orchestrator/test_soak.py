@@ -6,12 +6,15 @@ import pytest
 
 from orchestrator.soak import (
     NS_PER_S,
+    SPAN_FRACTION,
     TWO_TAU_P_VALUE,
     AdaptiveCriteria,
+    ApproachFit,
     SoakCriteria,
     SoakMonitor,
     SoakState,
     adaptive_criteria,
+    decide,
     fit_approach,
     slope_is_resolvable,
 )
@@ -197,3 +200,21 @@ def test_criteria_from_fitted_points() -> None:
     assert after_one.thermal_rate_dph_per_cpm == pytest.approx(0.5)
     after_two = adaptive_criteria([point, later], **kwargs)
     assert after_two.bias_slope_dph_per_c == pytest.approx(0.1)
+
+
+def test_a_change_to_come_above_the_span_limit_is_never_allowed() -> None:
+    # The bias slope allows 2 °C (0.04 / 0.02), but the point's temperature span limit does not.
+    fit = ApproachFit(600.0, (1500.0,), 20.0, -0.001, 0.002, -0.8, 0.9, 0.001, 0.003, None, True)
+    loose = replace(ADAPTIVE, bias_slope_dph_per_c=0.02, thermal_rate_dph_per_cpm=1.0)
+    assert decide(fit, loose, 0.02).settled
+    bounded = adaptive_criteria(
+        [],
+        floor_s=60.0,
+        bias_fraction=0.5,
+        fixed_slope_c_per_min=0.02,
+        prior_dph_per_cpm=2.0,
+        temperature_span_limit_c=1.0,
+    )
+    assert bounded.change_limit_c == pytest.approx(SPAN_FRACTION * 1.0)
+    decision = decide(fit, replace(loose, change_limit_c=bounded.change_limit_c), 0.02)
+    assert not decision.settled and decision.change_allowed_c == pytest.approx(0.5)
