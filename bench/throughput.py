@@ -1,11 +1,13 @@
 """Lab hours per calibrated IMU: one unit against four on the fixture (issue 15, acceptance).
 
-``python bench/throughput.py [--quick] [--pairs N] [--units 4]`` runs ``fogcal dry-run`` with one unit
-and with N units in turn (A B A B …), the same truth family and seed and the default procedure
-(``--quick``: the quick procedure, one pair). It prints each run's wall time, lab hours and lab hours per
-unit, then the median wall ratio (the work per unit grows; the second core takes the units' fits and
-recorders), the lab-hours ratio (the campaign's span, ``campaign.end_ns − start_ns``) and every unit's
-largest z-score against its own truth (tests/orchestrator/truth_scores.py).
+``python bench/throughput.py [--quick] [--pairs N] [--units 4] [--procedure NAME]`` runs ``fogcal
+dry-run`` with one unit and with N units in turn (A B A B …), the same truth family and seed and the
+default procedure (``--quick``: the quick procedure, one pair; ``--procedure production``: the
+production procedure, whose four-unit run must take at most 4 h of lab time per unit). It prints each
+run's wall time, lab hours and lab hours per unit, then the median wall ratio (the work per unit grows;
+the second core takes the units' fits and recorders), the lab-hours ratio (the campaign's span,
+``campaign.end_ns − start_ns``) and every unit's largest z-score against its own truth
+(tests/orchestrator/truth_scores.py).
 """
 
 from __future__ import annotations
@@ -116,8 +118,13 @@ def main() -> int:
     parser.add_argument("--quick", action="store_true", help="the quick procedure, one pair")
     parser.add_argument("--pairs", type=int, default=None, help=f"A B pairs (default {DEFAULT_PAIRS})")
     parser.add_argument("--units", type=int, default=DEFAULT_UNITS, help="units of the B runs")
+    parser.add_argument(
+        "--procedure",
+        default="full_temperature_tripartite",
+        help="a built-in procedure (default: full_temperature_tripartite)",
+    )
     args = parser.parse_args()
-    procedure = "quick" if args.quick else "full_temperature_tripartite"
+    procedure = "quick" if args.quick else args.procedure
     pairs = args.pairs if args.pairs is not None else (1 if args.quick else DEFAULT_PAIRS)
     results = compare(args.units, pairs, procedure)
     print_results(f"throughput: 1 unit vs {args.units} ({procedure})", results)
